@@ -1,0 +1,202 @@
+"""Grid benchmark: inverter + LC filter + resistive load (SPEC section 2).
+
+`GridPlant` is the physics only (abc frame, volts and amperes, no RL); `GridEnv` adds the
+dq0 frame, dead time, measurement noise, load source, normalisation and the task reward.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+
+from envs.errors import InputError
+from envs.frames import abc_to_dq0, dq0_to_abc
+from envs.load import LoadProcess, LoadSource, check_resistances
+
+
+@dataclass(frozen=True)
+class GridParams:
+    inductance_h: float = 2.3e-3
+    r_filter_ohm: float = 0.4
+    capacitance_f: float = 10e-6
+    r_capacitor_ohm: float = 1e-7
+    v_dc: float = 600.0
+    v_nom: float = 120.0 * math.sqrt(2.0)   # peak phase voltage, also the d reference
+    f_hz: float = 60.0
+    ts_s: float = 1e-4
+    i_nom: float = 12.0                      # random initial current range
+    i_lim: float = 16.0                      # current normalisation
+    v_lim: float = 285.0                     # voltage normalisation
+    noise_std_v: float = 0.4                 # measurement noise (standard deviation) on voltages
+
+
+def zoh_discretise(r_load_ohm: np.ndarray | float, p: GridParams = GridParams()) -> tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation of one phase for load resistances `r_load_ohm`.
+
+    Continuous model per phase, state x = [i, v], input m (modulation):
+        L di/dt = m v_DC/2 - R_f i - v_n,   C dv/dt = i - v_n/R,   v_n = R (v + R_c i)/(R + R_c)
+    Returns Phi (..., 2, 2) and Gamma (..., 2) with x+ = Phi x + Gamma m, from the closed form
+    expm(A t) = e^{s t} [c(t) I + sh(t) (A - s I)], s = tr(A)/2, w^2 = |s^2 - det A|.
+    """
+    r = np.asarray(r_load_ohm, dtype=float)
+    L, C, rc, t = p.inductance_h, p.capacitance_f, p.r_capacitor_ohm, p.ts_s
+    a11 = -(p.r_filter_ohm + r * rc / (r + rc)) / L
+    a12 = -r / ((r + rc) * L)
+    a21 = r / ((r + rc) * C)
+    a22 = -1.0 / ((r + rc) * C)
+    s = 0.5 * (a11 + a22)
+    det = a11 * a22 - a12 * a21
+    disc = s * s - det
+    w = np.sqrt(np.abs(disc))
+    oscillating = disc < 0.0
+    c = np.where(oscillating, np.cos(w * t), np.cosh(w * t))
+    wt_small = w * t < 1e-8
+    w_safe = np.where(wt_small, 1.0, w)
+    sh = np.where(wt_small, t, np.where(oscillating, np.sin(w * t), np.sinh(w * t)) / w_safe)
+    e = np.exp(s * t)
+    phi = np.empty(r.shape + (2, 2))
+    phi[..., 0, 0] = e * (c + sh * (a11 - s))
+    phi[..., 0, 1] = e * sh * a12
+    phi[..., 1, 0] = e * sh * a21
+    phi[..., 1, 1] = e * (c + sh * (a22 - s))
+    # Gamma = A^-1 (Phi - I) B with B = [v_DC / (2 L), 0]
+    b1 = p.v_dc / (2.0 * L)
+    gamma = np.empty(r.shape + (2,))
+    gamma[..., 0] = (a22 * (phi[..., 0, 0] - 1.0) - a12 * phi[..., 1, 0]) * b1 / det
+    gamma[..., 1] = (-a21 * (phi[..., 0, 0] - 1.0) + a11 * phi[..., 1, 0]) * b1 / det
+    return phi, gamma
+
+
+class GridPlant:
+    """Three decoupled single-phase LC filters with resistive loads, batched over environments.
+
+    State arrays have shape batch_shape + (3,) in the abc frame: inductor currents [A] and
+    capacitor voltages [V]. `step` applies the modulation `m_abc` (in [-1, 1], phase voltage
+    m v_DC/2) for one sampling period ts with the load `r_load_ohm` held over the step.
+    """
+
+    def __init__(self, params: GridParams = GridParams(), batch_shape: tuple[int, ...] = ()):
+        self.params = params
+        self.batch_shape = tuple(batch_shape)
+        self.i_abc = np.zeros(self.batch_shape + (3,))
+        self.v_abc = np.zeros(self.batch_shape + (3,))
+
+    def reset(self, i_abc: np.ndarray | None = None, v_abc: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        shape = self.batch_shape + (3,)
+        self.i_abc = np.broadcast_to(np.zeros(shape) if i_abc is None else np.asarray(i_abc, float), shape).copy()
+        self.v_abc = np.broadcast_to(np.zeros(shape) if v_abc is None else np.asarray(v_abc, float), shape).copy()
+        return self.i_abc.copy(), self.v_abc.copy()
+
+    def step(self, m_abc: np.ndarray, r_load_ohm: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        check_resistances(r_load_ohm, "GridPlant.step")
+        r = np.broadcast_to(np.asarray(r_load_ohm, dtype=float), self.batch_shape + (3,))
+        phi, gamma = zoh_discretise(r, self.params)
+        i, v = self.i_abc, self.v_abc
+        # x+ = Phi x + Gamma m, per phase
+        self.i_abc = phi[..., 0, 0] * i + phi[..., 0, 1] * v + gamma[..., 0] * m_abc
+        self.v_abc = phi[..., 1, 0] * i + phi[..., 1, 1] * v + gamma[..., 1] * m_abc
+        return self.i_abc.copy(), self.v_abc.copy()
+
+
+def voltage_tracking_reward(v_ref_dq0: np.ndarray, v_dq0: np.ndarray, v_lim: float, gamma: float) -> float:
+    """Mean root error r_v = -(1 - gamma)/3 sum_{d,q,0} sqrt(|v* - v| / v_lim)."""
+    return float(-(1.0 - gamma) / 3.0 * np.sqrt(np.abs(v_ref_dq0 - v_dq0) / v_lim).sum())
+
+
+class GridEnv(gym.Env):
+    """Voltage control of the inverter-fed LC filter in the rotating dq0 frame.
+
+    Observation (float32, normalised): [i_dq0/i_lim (3), v_dq0/v_lim (3), v*_dq0/v_lim (3)];
+    the voltages are the noisy measurements. The last `n_tracked` pairs (v, v*) are what the
+    feature wrapper builds errors from.
+    Action: dq0 modulation in [-1, 1]^3, transformed to abc with the observation's angle,
+    clipped per phase, applied one step later (dead time; zeros first).
+    Reward: `voltage_tracking_reward` on the measured voltage with discount `reward_gamma`.
+    Episodes end by truncation after `episode_steps`.
+    """
+
+    metadata = {"render_modes": []}
+    n_tracked = 3
+
+    def __init__(self, load: LoadSource | None = None, episode_steps: int = 1000,
+                 random_initial_state: bool = True, reward_gamma: float = 0.0,
+                 noise: bool = True, params: GridParams = GridParams()):
+        if episode_steps < 1:
+            raise InputError(f"episode_steps must be >= 1, got {episode_steps}")
+        self.params = params
+        self.load = load if load is not None else LoadProcess()
+        self.episode_steps = int(episode_steps)
+        self.random_initial_state = random_initial_state
+        self.reward_gamma = reward_gamma
+        self.noise = noise
+        self.plant = GridPlant(params)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(9,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
+        self._omega_ts = 2.0 * math.pi * params.f_hz * params.ts_s
+        self.v_ref_dq0 = np.array([params.v_nom, 0.0, 0.0])
+        self._reset_state()
+
+    def _reset_state(self) -> None:
+        self.steps = 0
+        self.theta_rad = 0.0
+        self.pending_m_abc = np.zeros(3)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._reset_state()
+        p = self.params
+        if self.random_initial_state:
+            i0 = self.np_random.uniform(-p.i_nom, p.i_nom, 3)
+            v0 = self.np_random.uniform(-p.v_nom, p.v_nom, 3)
+        else:
+            i0 = v0 = np.zeros(3)
+        # independent streams, so the load and the noise do not depend on the controller
+        load_seed, noise_seed = self.np_random.integers(0, 2**63, size=2)
+        self._noise_rng = np.random.default_rng(noise_seed)
+        self.load.reset(np.random.default_rng(load_seed))
+        self.plant.reset(i0, v0)
+        obs, signals = self._measure()
+        return obs, signals
+
+    def saturate(self, u_dq0: np.ndarray) -> np.ndarray:
+        """The dq0 action the plant really applies: per-phase clip in abc, seen back in dq0."""
+        m_abc = np.clip(dq0_to_abc(u_dq0, self.theta_rad), -1.0, 1.0)
+        return abc_to_dq0(m_abc, self.theta_rad)
+
+    def step(self, action: np.ndarray):
+        action = np.asarray(action, dtype=float)
+        if action.shape != (3,):
+            raise InputError(f"GridEnv action must have shape (3,), got {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise InputError(f"GridEnv action must be finite, got {action}")
+        m_abc = np.clip(dq0_to_abc(np.clip(action, -1.0, 1.0), self.theta_rad), -1.0, 1.0)
+        applied, self.pending_m_abc = self.pending_m_abc, m_abc
+        r_load = self.load.next_ohm()
+        self.plant.step(applied, r_load)
+        self.steps += 1
+        self.theta_rad = self._omega_ts * self.steps
+        obs, info = self._measure()
+        info["r_load_ohm"] = r_load
+        info["m_abc"] = applied
+        reward = info["reward_task"] * (1.0 - self.reward_gamma)
+        return obs, reward, False, self.steps >= self.episode_steps, info
+
+    def _measure(self) -> tuple[np.ndarray, dict]:
+        """Noisy measurement, observation and the physical signals (info) at the current angle."""
+        p = self.params
+        v_abc_measured = self.plant.v_abc
+        if self.noise:
+            v_abc_measured = v_abc_measured + self._noise_rng.normal(0.0, p.noise_std_v, 3)
+        v_dq0 = abc_to_dq0(self.plant.v_abc, self.theta_rad)
+        v_dq0_measured = abc_to_dq0(v_abc_measured, self.theta_rad)
+        i_dq0 = abc_to_dq0(self.plant.i_abc, self.theta_rad)
+        obs = np.concatenate([i_dq0 / p.i_lim, v_dq0_measured / p.v_lim, self.v_ref_dq0 / p.v_lim]).astype(np.float32)
+        info = {
+            "i_dq0": i_dq0, "v_dq0": v_dq0, "v_dq0_measured": v_dq0_measured, "v_ref_dq0": self.v_ref_dq0,
+            # evaluation metrics use gamma = 0 (SPEC section 5); the env reward applies reward_gamma
+            "reward_task": voltage_tracking_reward(self.v_ref_dq0, v_dq0_measured, p.v_lim, 0.0),
+            "reward_noise_free": voltage_tracking_reward(self.v_ref_dq0, v_dq0, p.v_lim, 0.0),
+        }
+        return obs, info
