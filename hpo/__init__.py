@@ -1,0 +1,1 @@
+"""Agents, training, evaluation, Optuna studies, sweeps, storage and the `sec-hpo` CLI."""
