@@ -14,25 +14,33 @@ import numpy as np
 _PHASE_SHIFTS = np.array([0.0, -2.0 * np.pi / 3.0, 2.0 * np.pi / 3.0])
 
 
-def park_matrix(theta_rad: float | np.ndarray) -> np.ndarray:
-    """Matrix T(theta) with x_dq0 = T @ x_abc; shape (..., 3, 3)."""
+def park_matrices(theta_rad: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """T(theta) and its inverse, x_dq0 = T @ x_abc and x_abc = T^-1 @ x_dq0; shapes (..., 3, 3)."""
     angles = np.asarray(theta_rad, dtype=float)[..., None] + _PHASE_SHIFTS
-    rows = [2.0 / 3.0 * np.cos(angles), -2.0 / 3.0 * np.sin(angles), np.full_like(angles, 1.0 / 3.0)]
-    return np.stack(rows, axis=-2)
+    cos, sin = np.cos(angles), np.sin(angles)
+    park = np.empty(angles.shape[:-1] + (3, 3))
+    park[..., 0, :] = 2.0 / 3.0 * cos
+    park[..., 1, :] = -2.0 / 3.0 * sin
+    park[..., 2, :] = 1.0 / 3.0
+    inverse = np.empty_like(park)
+    inverse[..., :, 0] = cos
+    inverse[..., :, 1] = -sin
+    inverse[..., :, 2] = 1.0
+    return park, inverse
 
 
-def inverse_park_matrix(theta_rad: float | np.ndarray) -> np.ndarray:
-    """Matrix T^-1(theta) with x_abc = T^-1 @ x_dq0; shape (..., 3, 3)."""
-    angles = np.asarray(theta_rad, dtype=float)[..., None] + _PHASE_SHIFTS
-    columns = [np.cos(angles), -np.sin(angles), np.ones_like(angles)]
-    return np.stack(columns, axis=-1)
+def clip_unit(x: np.ndarray) -> np.ndarray:
+    """Saturate to [-1, 1] (two ufuncs: np.clip's Python layer costs more than the work here)."""
+    return np.minimum(np.maximum(x, -1.0), 1.0)
 
 
 def abc_to_dq0(x_abc: np.ndarray, theta_rad: float | np.ndarray) -> np.ndarray:
     """Park transform of phase quantities (last axis a, b, c) to d, q, 0."""
-    return np.einsum("...ij,...j->...i", park_matrix(theta_rad), np.asarray(x_abc, dtype=float))
+    park, _ = park_matrices(theta_rad)
+    return np.einsum("...ij,...j->...i", park, np.asarray(x_abc, dtype=float))
 
 
 def dq0_to_abc(x_dq0: np.ndarray, theta_rad: float | np.ndarray) -> np.ndarray:
     """Inverse Park transform of d, q, 0 quantities back to phases a, b, c."""
-    return np.einsum("...ij,...j->...i", inverse_park_matrix(theta_rad), np.asarray(x_dq0, dtype=float))
+    _, inverse = park_matrices(theta_rad)
+    return np.einsum("...ij,...j->...i", inverse, np.asarray(x_dq0, dtype=float))

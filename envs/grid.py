@@ -5,6 +5,7 @@ dq0 frame, dead time, measurement noise, load source, normalisation and the task
 """
 from __future__ import annotations
 
+import cmath
 import math
 from dataclasses import dataclass
 
@@ -12,7 +13,7 @@ import gymnasium as gym
 import numpy as np
 
 from envs.errors import InputError
-from envs.frames import abc_to_dq0, dq0_to_abc
+from envs.frames import clip_unit, park_matrices
 from envs.load import LoadProcess, LoadSource, check_resistances
 
 
@@ -32,15 +33,14 @@ class GridParams:
     noise_std_v: float = 0.4                 # measurement noise (standard deviation) on voltages
 
 
-def zoh_discretise(r_load_ohm: np.ndarray | float, p: GridParams = GridParams()) -> tuple[np.ndarray, np.ndarray]:
-    """Exact zero-order-hold discretisation of one phase for load resistances `r_load_ohm`.
+def _zoh_coefficients(r, p: GridParams, xp):
+    """Phi and Gamma entries of one phase, written once for two backends.
 
-    Continuous model per phase, state x = [i, v], input m (modulation):
-        L di/dt = m v_DC/2 - R_f i - v_n,   C dv/dt = i - v_n/R,   v_n = R (v + R_c i)/(R + R_c)
-    Returns Phi (..., 2, 2) and Gamma (..., 2) with x+ = Phi x + Gamma m, from the closed form
-    expm(A t) = e^{s t} [c(t) I + sh(t) (A - s I)], s = tr(A)/2, w^2 = |s^2 - det A|.
+    `xp` is `cmath` (a python float r: one balanced load, the single-env hot path) or `numpy`
+    (an array r: a batch). The closed form expm(A t) = e^{s t} [cosh(q t) I + sinh(q t)/q (A - s I)],
+    s = tr(A)/2, q = sqrt(s^2 - det A), is evaluated in complex arithmetic so that the
+    oscillating (q imaginary) and the overdamped case need no branch.
     """
-    r = np.asarray(r_load_ohm, dtype=float)
     L, C, rc, t = p.inductance_h, p.capacitance_f, p.r_capacitor_ohm, p.ts_s
     a11 = -(p.r_filter_ohm + r * rc / (r + rc)) / L
     a12 = -r / ((r + rc) * L)
@@ -48,25 +48,30 @@ def zoh_discretise(r_load_ohm: np.ndarray | float, p: GridParams = GridParams())
     a22 = -1.0 / ((r + rc) * C)
     s = 0.5 * (a11 + a22)
     det = a11 * a22 - a12 * a21
-    disc = s * s - det
-    w = np.sqrt(np.abs(disc))
-    oscillating = disc < 0.0
-    c = np.where(oscillating, np.cos(w * t), np.cosh(w * t))
-    wt_small = w * t < 1e-8
-    w_safe = np.where(wt_small, 1.0, w)
-    sh = np.where(wt_small, t, np.where(oscillating, np.sin(w * t), np.sinh(w * t)) / w_safe)
-    e = np.exp(s * t)
-    phi = np.empty(r.shape + (2, 2))
-    phi[..., 0, 0] = e * (c + sh * (a11 - s))
-    phi[..., 0, 1] = e * sh * a12
-    phi[..., 1, 0] = e * sh * a21
-    phi[..., 1, 1] = e * (c + sh * (a22 - s))
+    q = xp.sqrt(s * s - det + 0j)
+    q = q + (q == 0) * 1e-300  # sinh(q t)/q -> t as q -> 0
+    c = xp.cosh(q * t).real
+    sh = (xp.sinh(q * t) / q).real
+    e = xp.exp(s * t + 0j).real
+    phi00, phi01 = e * (c + sh * (a11 - s)), e * sh * a12
+    phi10, phi11 = e * sh * a21, e * (c + sh * (a22 - s))
     # Gamma = A^-1 (Phi - I) B with B = [v_DC / (2 L), 0]
     b1 = p.v_dc / (2.0 * L)
-    gamma = np.empty(r.shape + (2,))
-    gamma[..., 0] = (a22 * (phi[..., 0, 0] - 1.0) - a12 * phi[..., 1, 0]) * b1 / det
-    gamma[..., 1] = (-a21 * (phi[..., 0, 0] - 1.0) + a11 * phi[..., 1, 0]) * b1 / det
-    return phi, gamma
+    gamma0 = (a22 * (phi00 - 1.0) - a12 * phi10) * b1 / det
+    gamma1 = (-a21 * (phi00 - 1.0) + a11 * phi10) * b1 / det
+    return phi00, phi01, phi10, phi11, gamma0, gamma1
+
+
+def zoh_discretise(r_load_ohm: np.ndarray | float, p: GridParams = GridParams()) -> tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation of one phase for load resistances `r_load_ohm`.
+
+    Continuous model per phase, state x = [i, v], input m (modulation):
+        L di/dt = m v_DC/2 - R_f i - v_n,   C dv/dt = i - v_n/R,   v_n = R (v + R_c i)/(R + R_c)
+    Returns Phi (..., 2, 2) and Gamma (..., 2) with x+ = Phi x + Gamma m.
+    """
+    phi00, phi01, phi10, phi11, gamma0, gamma1 = _zoh_coefficients(np.asarray(r_load_ohm, dtype=float), p, np)
+    phi = np.stack([np.stack([phi00, phi01], -1), np.stack([phi10, phi11], -1)], -2)
+    return phi, np.stack([gamma0, gamma1], -1)
 
 
 class GridPlant:
@@ -91,18 +96,21 @@ class GridPlant:
 
     def step(self, m_abc: np.ndarray, r_load_ohm: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         check_resistances(r_load_ohm, "GridPlant.step")
-        r = np.broadcast_to(np.asarray(r_load_ohm, dtype=float), self.batch_shape + (3,))
-        phi, gamma = zoh_discretise(r, self.params)
+        if isinstance(r_load_ohm, (float, int)):
+            coefficients = _zoh_coefficients(float(r_load_ohm), self.params, cmath)
+        else:
+            coefficients = _zoh_coefficients(np.asarray(r_load_ohm, dtype=float), self.params, np)
+        phi00, phi01, phi10, phi11, gamma0, gamma1 = coefficients
         i, v = self.i_abc, self.v_abc
         # x+ = Phi x + Gamma m, per phase
-        self.i_abc = phi[..., 0, 0] * i + phi[..., 0, 1] * v + gamma[..., 0] * m_abc
-        self.v_abc = phi[..., 1, 0] * i + phi[..., 1, 1] * v + gamma[..., 1] * m_abc
+        self.i_abc = phi00 * i + phi01 * v + gamma0 * m_abc
+        self.v_abc = phi10 * i + phi11 * v + gamma1 * m_abc
         return self.i_abc.copy(), self.v_abc.copy()
 
 
-def voltage_tracking_reward(v_ref_dq0: np.ndarray, v_dq0: np.ndarray, v_lim: float, gamma: float) -> float:
-    """Mean root error r_v = -(1 - gamma)/3 sum_{d,q,0} sqrt(|v* - v| / v_lim)."""
-    return float(-(1.0 - gamma) / 3.0 * np.sqrt(np.abs(v_ref_dq0 - v_dq0) / v_lim).sum())
+def voltage_tracking_reward(v_ref_dq0: np.ndarray, v_dq0: np.ndarray, v_lim: float, gamma: float) -> np.ndarray:
+    """Mean root error r_v = -(1 - gamma)/3 sum_{d,q,0} sqrt(|v* - v| / v_lim), over the last axis."""
+    return -(1.0 - gamma) / 3.0 * np.sqrt(np.abs(v_ref_dq0 - v_dq0) / v_lim).sum(axis=-1)
 
 
 class GridEnv(gym.Env):
@@ -140,8 +148,13 @@ class GridEnv(gym.Env):
 
     def _reset_state(self) -> None:
         self.steps = 0
-        self.theta_rad = 0.0
+        self._set_angle(0.0)
         self.pending_m_abc = np.zeros(3)
+
+    def _set_angle(self, theta_rad: float) -> None:
+        # one angle per step for the observation and for the action computed from it
+        self.theta_rad = theta_rad
+        self._park, self._inverse_park = park_matrices(theta_rad)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -162,21 +175,20 @@ class GridEnv(gym.Env):
 
     def saturate(self, u_dq0: np.ndarray) -> np.ndarray:
         """The dq0 action the plant really applies: per-phase clip in abc, seen back in dq0."""
-        m_abc = np.clip(dq0_to_abc(u_dq0, self.theta_rad), -1.0, 1.0)
-        return abc_to_dq0(m_abc, self.theta_rad)
+        return self._park @ clip_unit(self._inverse_park @ u_dq0)
 
     def step(self, action: np.ndarray):
         action = np.asarray(action, dtype=float)
         if action.shape != (3,):
             raise InputError(f"GridEnv action must have shape (3,), got {action.shape}")
-        if not np.all(np.isfinite(action)):
+        if not np.isfinite(action).all():
             raise InputError(f"GridEnv action must be finite, got {action}")
-        m_abc = np.clip(dq0_to_abc(np.clip(action, -1.0, 1.0), self.theta_rad), -1.0, 1.0)
+        m_abc = clip_unit(self._inverse_park @ clip_unit(action))
         applied, self.pending_m_abc = self.pending_m_abc, m_abc
         r_load = self.load.next_ohm()
         self.plant.step(applied, r_load)
         self.steps += 1
-        self.theta_rad = self._omega_ts * self.steps
+        self._set_angle(self._omega_ts * self.steps)
         obs, info = self._measure()
         info["r_load_ohm"] = r_load
         info["m_abc"] = applied
@@ -189,14 +201,12 @@ class GridEnv(gym.Env):
         v_abc_measured = self.plant.v_abc
         if self.noise:
             v_abc_measured = v_abc_measured + self._noise_rng.normal(0.0, p.noise_std_v, 3)
-        v_dq0 = abc_to_dq0(self.plant.v_abc, self.theta_rad)
-        v_dq0_measured = abc_to_dq0(v_abc_measured, self.theta_rad)
-        i_dq0 = abc_to_dq0(self.plant.i_abc, self.theta_rad)
+        v_dq0, v_dq0_measured, i_dq0 = np.stack([self.plant.v_abc, v_abc_measured, self.plant.i_abc]) @ self._park.T
         obs = np.concatenate([i_dq0 / p.i_lim, v_dq0_measured / p.v_lim, self.v_ref_dq0 / p.v_lim]).astype(np.float32)
+        # evaluation metrics use gamma = 0 (SPEC section 5); the env reward applies reward_gamma
+        measured_reward, true_reward = voltage_tracking_reward(self.v_ref_dq0, np.stack([v_dq0_measured, v_dq0]), p.v_lim, 0.0)
         info = {
-            "i_dq0": i_dq0, "v_dq0": v_dq0, "v_dq0_measured": v_dq0_measured, "v_ref_dq0": self.v_ref_dq0,
-            # evaluation metrics use gamma = 0 (SPEC section 5); the env reward applies reward_gamma
-            "reward_task": voltage_tracking_reward(self.v_ref_dq0, v_dq0_measured, p.v_lim, 0.0),
-            "reward_noise_free": voltage_tracking_reward(self.v_ref_dq0, v_dq0, p.v_lim, 0.0),
+            "i_dq0": i_dq0, "v_dq0": v_dq0, "v_measured_dq0": v_dq0_measured, "v_ref_dq0": self.v_ref_dq0,
+            "reward_task": float(measured_reward), "reward_noise_free": float(true_reward),
         }
         return obs, info

@@ -106,6 +106,8 @@ class ConstantLoad(ProfileLoad):
 
 
 def check_resistances(r_load_ohm: np.ndarray | float, what: str) -> None:
+    if isinstance(r_load_ohm, float) and math.isfinite(r_load_ohm) and r_load_ohm > 0.0:
+        return  # the per-step hot path
     values = np.asarray(r_load_ohm, dtype=float)
     if values.size == 0:
         raise InputError(f"{what}: no resistance values")

@@ -16,13 +16,14 @@ import gymnasium as gym
 import numpy as np
 
 from envs.errors import InputError
+from envs.frames import clip_unit
 
 
 def check_action(action: np.ndarray, space: gym.spaces.Box, who: str) -> np.ndarray:
     action = np.asarray(action, dtype=float)
     if action.shape != space.shape:
         raise InputError(f"{who} action must have shape {space.shape}, got {action.shape}")
-    if not np.all(np.isfinite(action)):
+    if not np.isfinite(action).all():
         raise InputError(f"{who} action must be finite, got {action}")
     return action
 
@@ -91,7 +92,7 @@ class SecWrapper(gym.Wrapper):
 
     def step(self, action: np.ndarray):
         c = self.config
-        action = np.clip(check_action(action, self.action_space, "SecWrapper"), -1.0, 1.0)
+        action = clip_unit(check_action(action, self.action_space, "SecWrapper"))
         u_p, u_i = action[: self.m], action[self.m:]
         self.zeta = self.zeta + c.integrator_gain * u_i
         u = u_p + self.zeta
@@ -138,7 +139,7 @@ class TrackingFeatures(gym.Wrapper):
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        self._memory = info.get("action_memory", np.clip(np.asarray(action, dtype=float), -1.0, 1.0))
+        self._memory = info["action_memory"] if "action_memory" in info else clip_unit(np.asarray(action, dtype=float))
         return self._features(obs), reward, terminated, truncated, info
 
     def _features(self, obs: np.ndarray) -> np.ndarray:

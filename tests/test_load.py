@@ -1,0 +1,62 @@
+"""Load process, profiles and the package data copies."""
+import filecmp
+import os
+
+import numpy as np
+import pytest
+
+from envs.errors import InputError
+from envs.load import LoadProcess, LoadProcessParams, ProfileLoad, package_data, read_load_profile
+
+
+def test_load_process_is_reproducible_and_bounded():
+    a = LoadProcess().sample_profile(20_000, seed=11)
+    b = LoadProcess().sample_profile(20_000, seed=11)
+    c = LoadProcess().sample_profile(20_000, seed=12)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    assert a.min() >= 14.0 and a.max() <= 200.0
+
+
+def test_load_process_without_events_has_ou_stationary_statistics():
+    # Vasicek: stationary mean eta and variance sigma^2 / (2 lambda) (Euler step: ~1 % bias at lambda dt = 0.08)
+    params = LoadProcessParams(event_probability=0.0, mean_low_ohm=100.0, mean_high_ohm=100.0)
+    values = LoadProcess(params).sample_profile(400_000, seed=5)[1000:]
+    assert values.mean() == pytest.approx(100.0, abs=0.05)
+    expected_var = 40.0**2 / (2 * 800.0) / (1 - 800.0 * 1e-4 / 2)
+    assert values.var() == pytest.approx(expected_var, rel=0.05)
+
+
+def test_load_process_events_change_the_mean():
+    values = LoadProcess().sample_profile(100_000, seed=3)
+    # with ~200 events in 1e5 steps, the 1000-step means wander over the whole range
+    block_means = values.reshape(100, 1000).mean(axis=1)
+    assert block_means.max() - block_means.min() > 50.0
+
+
+def test_profile_load_replays_and_holds_last_value():
+    load = ProfileLoad(np.array([10.0, 20.0, 30.0]))
+    load.reset(np.random.default_rng(0))
+    assert [load.next_ohm() for _ in range(5)] == [10.0, 20.0, 30.0, 30.0, 30.0]
+    load.reset(np.random.default_rng(0))
+    assert load.next_ohm() == 10.0
+
+
+@pytest.mark.parametrize("content, message", [
+    ("step,r_load_ohm\n0,10\n1,-3\n", "finite value > 0"),
+    ("step,r_load_ohm\n0,10\n1,nan\n", "finite value > 0"),
+    ("step,resistance\n0,10\n", "expected columns"),
+    ("step,r_load_ohm\n0,10\n2,10\n", "without gaps"),
+    ("step,r_load_ohm\n", "no rows"),
+    ("", "not a readable CSV"),
+])
+def test_malformed_profile_is_rejected(tmp_path, content, message):
+    path = tmp_path / "profile.csv"
+    path.write_text(content)
+    with pytest.raises(InputError, match=message):
+        read_load_profile(path)
+
+
+def test_package_data_are_unchanged_copies(shared_data_dir):
+    for name in os.listdir(shared_data_dir):
+        assert filecmp.cmp(package_data(name), os.path.join(shared_data_dir, name), shallow=False), name
