@@ -201,10 +201,12 @@ class GridEnv(gym.Env):
         v_abc_measured = self.plant.v_abc
         if self.noise:
             v_abc_measured = v_abc_measured + self._noise_rng.normal(0.0, p.noise_std_v, 3)
-        v_dq0, v_dq0_measured, i_dq0 = np.stack([self.plant.v_abc, v_abc_measured, self.plant.i_abc]) @ self._park.T
+        # rows: measured v, true v, true i; one matrix product for the three transforms
+        signals_dq0 = np.array([v_abc_measured, self.plant.v_abc, self.plant.i_abc]) @ self._park.T
+        v_dq0_measured, v_dq0, i_dq0 = signals_dq0
         obs = np.concatenate([i_dq0 / p.i_lim, v_dq0_measured / p.v_lim, self.v_ref_dq0 / p.v_lim]).astype(np.float32)
         # evaluation metrics use gamma = 0 (SPEC section 5); the env reward applies reward_gamma
-        measured_reward, true_reward = voltage_tracking_reward(self.v_ref_dq0, np.stack([v_dq0_measured, v_dq0]), p.v_lim, 0.0)
+        measured_reward, true_reward = voltage_tracking_reward(self.v_ref_dq0, signals_dq0[:2], p.v_lim, 0.0)
         info = {
             "i_dq0": i_dq0, "v_dq0": v_dq0, "v_measured_dq0": v_dq0_measured, "v_ref_dq0": self.v_ref_dq0,
             "reward_task": float(measured_reward), "reward_noise_free": float(true_reward),

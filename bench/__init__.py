@@ -1,0 +1,1 @@
+"""Benchmarks (speed, scaling, small-budget experiments); run with `make bench`, never by CI."""

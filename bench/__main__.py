@@ -1,0 +1,14 @@
+"""`python -m bench`: run every speed benchmark module that exposes `main()` and takes no arguments."""
+import importlib
+import pkgutil
+
+import bench
+
+# experiments that train many agents take their own arguments and are run explicitly
+SKIP = {"sec_vs_ddpg"}
+
+for module in sorted(m.name for m in pkgutil.iter_modules(bench.__path__)):
+    if module.startswith("_") or module in SKIP:
+        continue
+    print(f"== bench.{module}")
+    importlib.import_module(f"bench.{module}").main()

@@ -1,0 +1,377 @@
+"""The hyperparameter table (SPEC section 4) as one typed schema, and the run-file format.
+
+Every row of the paper's table is a `Field`: its type, range, search scale, default (the
+paper's best), the methods it exists for and the algorithms that use it. Validation, the Optuna
+search space (`suggest`), the CLI help and the report tables all read `FIELDS`; nothing else
+repeats a range or a default.
+
+A config is a flat dict `{field name: value}`. `validate(config, method, algo)` fills the
+defaults and raises `InputError` naming the field and its allowed range. Step-valued parameters
+(decay starts and ends, the buffer size) are fractions of the training budget N, so a config
+transfers across budgets; episode length, train frequency and learning starts are env steps.
+
+Run file (YAML, `studies/*.yaml`; every key optional):
+
+    benchmark: grid          # grid | drive
+    method: sec-ddpg         # sec-ddpg | ddpg
+    algo: ddpg               # ddpg | td3 | sac
+    steps: 5000000           # training budget N (env steps)
+    config:                  # schema fields; the rest keep their defaults (the paper's best)
+      critic_layers: 2
+      critic_neurons: 64
+
+`read_run_file(path)` validates it and returns a `RunSpec`; `paper_config` is the paper's
+configuration, `authors_config` the one the authors' code effectively ran (SPEC sections 1, 4).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from envs.errors import InputError
+from envs.factory import BENCHMARKS
+
+METHODS = ("sec-ddpg", "ddpg")
+ALGOS = ("ddpg", "td3", "sac")
+BOTH = frozenset(METHODS)
+SEC_ONLY = frozenset({"sec-ddpg"})
+ALL_ALGOS = frozenset(ALGOS)
+# SAC explores with its stochastic policy; OU action noise belongs to the deterministic ones
+NOISE_ALGOS = frozenset({"ddpg", "td3"})
+
+PAPER_STEPS = 5_000_000      # the paper's N
+AUTHORS_STEPS = 500_000      # what the authors' code ran
+MIN_BUFFER_SAMPLES = 20_000  # the table's lower bound of the replay buffer
+
+
+@dataclass(frozen=True)
+class Field:
+    """One hyperparameter. `low`/`high` are inclusive; `log` is the search scale."""
+
+    name: str
+    kind: Literal["float", "int", "categorical"]
+    default: Any
+    help: str
+    symbol: str                       # the paper's notation, for report tables
+    low: float | None = None
+    high: float | None = None
+    log: bool = False
+    choices: tuple[str, ...] = ()
+    unit: str = ""                    # "fraction of N", "env steps", ...
+    methods: frozenset[str] = BOTH
+    algos: frozenset[str] = ALL_ALGOS
+    in_paper: bool = True             # a row of the paper's table (False: an SB3 setting we expose)
+
+    def range_text(self) -> str:
+        if self.kind == "categorical":
+            return "{" + ", ".join(self.choices) + "}"
+        scale = " log" if self.log else ""
+        kind = "int " if self.kind == "int" else ""
+        return f"{kind}[{self.low:g}, {self.high:g}]{scale}"
+
+    def check(self, value: Any) -> Any:
+        """The value converted to the field's type; InputError if it is not allowed."""
+        if self.kind == "categorical":
+            if value not in self.choices:
+                raise InputError(f"{self.name} = {value!r} is not allowed; choose one of {self.range_text()}")
+            return value
+        number = _number(self.name, value)
+        if self.kind == "int":
+            if number != math.floor(number):
+                raise InputError(f"{self.name} = {value!r} must be an integer in {self.range_text()}")
+            number = int(number)
+        if not self.low <= number <= self.high:
+            raise InputError(f"{self.name} = {value!r} is out of range {self.range_text()}")
+        return number
+
+
+def _number(name: str, value: Any) -> float:
+    # YAML 1.1 reads 1e-4 (no dot) as a string; accept any numeric string, reject bools
+    if isinstance(value, bool):
+        raise InputError(f"{name} = {value!r} must be a number")
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} = {value!r} must be a number") from None
+    if not math.isfinite(number):
+        raise InputError(f"{name} = {value!r} must be finite")
+    return number
+
+
+_FIELDS = [
+    Field("episode_steps", "int", 2811, "episode length K", "K", 1, 5000, unit="env steps"),
+    Field("actor_slope", "float", 0.208, "LeakyReLU slope of the actor's hidden layers", "beta_mu",
+          1e-3, 0.5, log=True),
+    Field("critic_slope", "float", 6.79e-3, "LeakyReLU slope of the critic's hidden layers", "beta_q",
+          1e-3, 0.5, log=True),
+    Field("actor_layers", "int", 2, "hidden layers of the actor", "l_mu", 1, 4),
+    Field("actor_neurons", "int", 25, "neurons per hidden layer of the actor", "n_mu", 10, 200),
+    Field("critic_layers", "int", 4, "hidden layers of the critic", "l_q", 1, 4),
+    Field("critic_neurons", "int", 295, "neurons per hidden layer of the critic", "n_q", 10, 300),
+    Field("learning_rate", "float", 3.75e-4, "learning rate alpha of actor and critic", "alpha",
+          1e-6, 5e-2, log=True),
+    Field("lr_decay_start", "float", 0.275, "step where the linear learning-rate decay starts",
+          "k_alpha0", 0.0, 1.0, unit="fraction of N"),
+    # the paper's 0.324 = 1.62e6 / 5e6; the authors' code ended at start + 0.324 (authors_config)
+    Field("lr_decay_end", "float", 0.324, "step where the decay reaches the final rate (>= start)",
+          "k_alpha1", 0.0, 1.0, unit="fraction of N"),
+    Field("final_learning_rate", "float", 3.13e-4, "learning rate after the decay (<= alpha)",
+          "alpha_final", 1e-12, 5e-2, log=True),
+    Field("optimizer", "categorical", "Adam", "optimizer of actor and critic", "optimizer",
+          choices=("Adam", "SGD", "RMSprop")),
+    Field("gamma", "float", 0.946, "discount factor (also the reward normalisation 1 - gamma)", "gamma",
+          0.5, 0.999),
+    Field("buffer_size", "float", 0.774,
+          f"replay buffer size; the buffer holds max({MIN_BUFFER_SAMPLES}, fraction N) samples, at most N",
+          "M", 0.0, 1.0, unit="fraction of N"),
+    Field("batch_size", "int", 261, "mini-batch size", "B", 16, 1024),
+    Field("tau", "float", 2.61e-3, "target network update (Polyak) factor", "tau", 1e-4, 0.3, log=True),
+    Field("actor_weight_scale", "float", 8.5e-4, "factor on the actor's initial weights", "chi_w",
+          5e-5, 0.2, log=True),
+    Field("actor_bias_scale", "float", 2e-2, "factor on the actor's initial biases", "chi_b",
+          5e-4, 0.2, log=True),
+    Field("penalty_p_decay_start", "float", 0.23, "step where kappa_P starts to fall to 0", "k_kappaP0",
+          0.0, 1.0, unit="fraction of N", methods=SEC_ONLY),
+    Field("penalty_i_decay_start", "float", 0.55, "step where kappa_I starts to fall to 0", "k_kappaI0",
+          0.0, 1.0, unit="fraction of N", methods=SEC_ONLY),
+    Field("noise_stiffness", "float", 31.58, "OU exploration noise stiffness lambda (dt = ts)", "lambda",
+          1.0, 50.0, unit="1/s", algos=NOISE_ALGOS),
+    Field("noise_diffusion", "float", 2.6e-2, "OU exploration noise diffusion sigma", "sigma",
+          1e-2, 1.0, log=True, algos=NOISE_ALGOS),
+    Field("train_freq", "int", 2, "env steps between updates (then one gradient step per env step)",
+          "f_train", 1, 15000, unit="env steps"),
+    Field("penalty_p", "float", 1.48, "SEC penalty scale kappa_P on |u_P|", "kappa_P", 0.0, 2.0,
+          methods=SEC_ONLY),
+    Field("penalty_i", "float", 1.13, "SEC penalty scale kappa_I on |u_I|", "kappa_I", 0.0, 2.0,
+          methods=SEC_ONLY),
+    Field("integrator_gain", "float", 0.31, "SEC integrator scale T_I", "T_I", 5e-3, 2.0, methods=SEC_ONLY),
+    # paper semantics: independent of T_I (the authors' code ran T_I * 0.66; authors_config)
+    Field("anti_windup_gain", "float", 0.66, "SEC anti-windup scale T_AW", "T_AW", 1e-5, 1.0,
+          methods=SEC_ONLY),
+    Field("past_measurements", "int", 5, "past measurements xi in the observation", "xi", 0, 50),
+    Field("learning_starts", "int", 100, "random-action warm-up before the first update (SB3's default)",
+          "k_start", 0, 100_000, unit="env steps", in_paper=False),
+]
+FIELDS: dict[str, Field] = {f.name: f for f in _FIELDS}
+
+# The authors' code differed from the paper here (SPEC sections 1 and 4).
+AUTHORS_OVERRIDES = {
+    "lr_decay_end": FIELDS["lr_decay_start"].default + FIELDS["lr_decay_end"].default,
+    "anti_windup_gain": FIELDS["integrator_gain"].default * FIELDS["anti_windup_gain"].default,
+}
+
+
+def check_choice(name: str, value: Any, choices: tuple[str, ...]) -> str:
+    if value not in choices:
+        raise InputError(f"{name} = {value!r} is not allowed; choose one of {', '.join(choices)}")
+    return value
+
+
+def fields_for(method: str, algo: str = "ddpg") -> list[Field]:
+    """The fields that exist for `method` trained with `algo`, in table order."""
+    check_choice("method", method, METHODS)
+    check_choice("algo", algo, ALGOS)
+    return [f for f in _FIELDS if method in f.methods and algo in f.algos]
+
+
+def validate(config: dict[str, Any], method: str, algo: str = "ddpg") -> dict[str, Any]:
+    """The complete config for `method`/`algo`: values checked and converted, defaults filled in."""
+    if not isinstance(config, dict):
+        raise InputError(f"a config must be a mapping of hyperparameters, got {type(config).__name__}")
+    allowed = {f.name: f for f in fields_for(method, algo)}
+    for name in config:
+        if name in allowed:
+            continue
+        if name not in FIELDS:
+            raise InputError(f"unknown hyperparameter {name!r}; known: {', '.join(FIELDS)}")
+        f = FIELDS[name]
+        if method not in f.methods:
+            raise InputError(f"{name} is a SEC hyperparameter; it does not exist for method {method}")
+        raise InputError(f"{name} is not used by algo {algo} (only {', '.join(sorted(f.algos))})")
+    out = {name: f.check(config[name]) if name in config else f.default for name, f in allowed.items()}
+    if out["lr_decay_end"] < out["lr_decay_start"]:
+        raise InputError(f"lr_decay_end = {out['lr_decay_end']:g} must be in [lr_decay_start = "
+                         f"{out['lr_decay_start']:g}, 1]")
+    if out["final_learning_rate"] > out["learning_rate"]:
+        raise InputError(f"final_learning_rate = {out['final_learning_rate']:g} must be in [1e-12, "
+                         f"learning_rate = {out['learning_rate']:g}]")
+    return out
+
+
+def paper_config(benchmark: str, method: str, algo: str = "ddpg") -> dict[str, Any]:
+    """The paper's best configuration. It was tuned on the grid and used unchanged on the drive."""
+    check_choice("benchmark", benchmark, BENCHMARKS)
+    return validate({}, method, algo)
+
+
+def authors_config(benchmark: str, method: str, algo: str = "ddpg") -> dict[str, Any]:
+    """What the authors' code effectively ran (with N = AUTHORS_STEPS)."""
+    config = paper_config(benchmark, method, algo)
+    config.update({k: v for k, v in AUTHORS_OVERRIDES.items() if k in config})
+    return validate(config, method, algo)
+
+
+def buffer_samples(buffer_fraction: float, total_steps: int) -> int:
+    """Replay buffer capacity: the fraction of N, at least the table's 2e4, never more than N."""
+    return int(min(total_steps, max(MIN_BUFFER_SAMPLES, round(buffer_fraction * total_steps))))
+
+
+# --- Optuna search space -------------------------------------------------------------------------
+# Optuna samplers need fixed distributions, so the two dependent bounds are searched through
+# derived parameters: the decay end as a fraction of the steps left after the start, and the
+# final learning rate as a ratio to alpha (its range reaches 1e-12 for the largest alpha).
+
+@dataclass(frozen=True)
+class DerivedParam:
+    """A search parameter standing in for `field` whose range depends on `base`."""
+
+    name: str
+    field: str
+    base: str
+    low: float
+    high: float
+    log: bool
+
+    def to_field(self, value: float, base_value: float) -> float:
+        if self.field == "lr_decay_end":
+            return base_value + value * (1.0 - base_value)
+        return max(FIELDS["final_learning_rate"].low, base_value * value)
+
+
+DERIVED = {
+    "lr_decay_end": DerivedParam("lr_decay_duration", "lr_decay_end", "lr_decay_start", 0.0, 1.0, False),
+    "final_learning_rate": DerivedParam("final_lr_ratio", "final_learning_rate", "learning_rate",
+                                        FIELDS["final_learning_rate"].low / FIELDS["learning_rate"].high,
+                                        1.0, True),
+}
+
+
+def search_fields(method: str, algo: str = "ddpg") -> list[str]:
+    """The paper's search space for `method`: every table row that exists for it."""
+    return [f.name for f in fields_for(method, algo) if f.in_paper]
+
+
+def suggest(trial, method: str, searched: list[str] | None = None, fixed: dict[str, Any] | None = None,
+            algo: str = "ddpg") -> dict[str, Any]:
+    """Ask an Optuna trial for each searched field and return the validated config.
+
+    `searched` defaults to the paper's search space; `fixed` sets other fields (the rest keep
+    their defaults). lr_decay_end and final_learning_rate appear in `trial.params` as
+    lr_decay_duration and final_lr_ratio (see `config_from_params`).
+    """
+    fixed = dict(fixed or {})
+    searched = list(search_fields(method, algo) if searched is None else searched)
+    allowed = {f.name: f for f in fields_for(method, algo)}
+    for name in searched:
+        if name not in allowed:
+            validate({name: FIELDS[name].default} if name in FIELDS else {name: None}, method, algo)
+        if name in fixed:
+            raise InputError(f"{name} is both searched and fixed")
+    params = {}
+    for name in searched:
+        if name in DERIVED:
+            d = DERIVED[name]
+            params[d.name] = trial.suggest_float(d.name, d.low, d.high, log=d.log)
+            continue
+        f = allowed[name]
+        if f.kind == "categorical":
+            params[name] = trial.suggest_categorical(name, list(f.choices))
+        elif f.kind == "int":
+            params[name] = trial.suggest_int(name, int(f.low), int(f.high), log=f.log)
+        else:
+            params[name] = trial.suggest_float(name, f.low, f.high, log=f.log)
+    return config_from_params(params, method, fixed, algo)
+
+
+def config_from_params(params: dict[str, Any], method: str, fixed: dict[str, Any] | None = None,
+                       algo: str = "ddpg") -> dict[str, Any]:
+    """The validated config of a trial's `params` (as `suggest` asked for them) plus `fixed`."""
+    config = dict(fixed or {})
+    derived = {d.name: d for d in DERIVED.values()}
+    for name, value in params.items():
+        if name not in derived:
+            config[name] = value
+    defaults = validate(dict(config, lr_decay_end=1.0, final_learning_rate=FIELDS["final_learning_rate"].low)
+                        if any(n in derived for n in params) else config, method, algo)
+    for name, value in params.items():
+        if name in derived:
+            d = derived[name]
+            config[d.field] = d.to_field(value, defaults[d.base])
+    return validate(config, method, algo)
+
+
+# --- run files ---------------------------------------------------------------------------------
+
+@dataclass
+class RunSpec:
+    """What to train: benchmark, method, algorithm, budget and the validated hyperparameters."""
+
+    benchmark: str = "grid"
+    method: str = "sec-ddpg"
+    algo: str = "ddpg"
+    steps: int = PAPER_STEPS
+    config: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self):
+        check_choice("benchmark", self.benchmark, BENCHMARKS)
+        check_choice("method", self.method, METHODS)
+        check_choice("algo", self.algo, ALGOS)
+        steps = _number("steps", self.steps)
+        if steps != math.floor(steps) or steps < 1:
+            raise InputError(f"steps = {self.steps!r} must be an integer >= 1")
+        self.steps = int(steps)
+        self.config = validate(self.config, self.method, self.algo)
+
+
+RUN_KEYS = ("benchmark", "method", "algo", "steps", "config")
+
+
+def read_run_file(path: str | Path, **overrides: Any) -> RunSpec:
+    """A run file (see the module docstring) with `overrides` (non-None values) applied on top.
+
+    `overrides["config"]` is merged into the file's config rather than replacing it.
+    """
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(2, "no such file", str(path))
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise InputError(f"{path}: not valid YAML ({exc.__class__.__name__})") from None
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: a run file is a mapping with keys {', '.join(RUN_KEYS)}")
+    unknown = sorted(set(data) - set(RUN_KEYS))
+    if unknown:
+        raise InputError(f"{path}: unknown key {unknown[0]!r}; allowed: {', '.join(RUN_KEYS)}")
+    config = data.get("config") or {}
+    if not isinstance(config, dict):
+        raise InputError(f"{path}: config must be a mapping of hyperparameters")
+    spec = {k: v for k, v in data.items() if k != "config"}
+    spec.update({k: v for k, v in overrides.items() if v is not None and k != "config"})
+    config = {**config, **(overrides.get("config") or {})}
+    try:
+        return RunSpec(**spec, config=config)
+    except InputError as exc:
+        raise InputError(f"{path}: {exc}") from None
+
+
+def help_table(method: str | None = None) -> str:
+    """One line per field (name, range, default, unit): the CLI help and a quick reference."""
+    rows = []
+    for f in _FIELDS:
+        if method is not None and method not in f.methods:
+            continue
+        tags = []
+        if f.methods == SEC_ONLY:
+            tags.append("SEC only")
+        if f.algos != ALL_ALGOS:
+            tags.append("/".join(sorted(f.algos)))
+        if f.unit:
+            tags.append(f.unit)
+        note = f" ({'; '.join(tags)})" if tags else ""
+        rows.append(f"  {f.name:<22} {f.range_text():<24} default {f.default!s:<8} {f.help}{note}")
+    return "\n".join(rows)
