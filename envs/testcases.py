@@ -2,7 +2,8 @@
 
 A controller is a callable from the observation of the env it sees to an action, with an
 optional `reset()` (called at every episode start) and an optional `wrap_env(env) -> env`
-(an agent's feature/SEC stack). Every controller run on a test case sees the same seeds, so
+(an agent's feature/SEC stack), or a stable-baselines3 model trained on the bare plant env
+(its deterministic `predict` is used). Every controller run on a test case sees the same seeds, so
 the same loads, references and measurement noise.
 
 Metrics are mean per-step task rewards with gamma = 0 and no SEC penalties, read from
@@ -69,7 +70,10 @@ class TestCase:
     windows: dict[str, tuple[int, int]] = field(default_factory=dict)
     description: str = ""
 
-    def run(self, controller: Callable, trace: bool = False, progress: bool = False) -> TestResult:
+    def run(self, controller: Callable, trace: bool = False) -> TestResult:
+        if hasattr(controller, "predict") and not callable(controller):
+            model = controller
+            controller = lambda obs: model.predict(obs, deterministic=True)[0]  # noqa: E731
         env = self.make_env()
         wrap = getattr(controller, "wrap_env", None)
         if wrap is not None:

@@ -222,3 +222,12 @@ def test_controllers_see_identical_noise_and_loads():
     np.testing.assert_array_equal(a["r_load_ohm"], b["r_load_ohm"])
     noise_a = a[["v_measured_d", "v_measured_q"]].to_numpy() - a[["v_d", "v_q"]].to_numpy()
     assert len(a) == 600 and np.abs(noise_a).max() > 0
+
+
+def test_test_case_runs_a_plain_sb3_model():
+    from stable_baselines3 import DDPG
+
+    case = get_test_case("grid", "hpo", episodes=1, episode_steps=50)
+    model = DDPG("MlpPolicy", case.make_env(), policy_kwargs={"net_arch": [8]}, seed=0)
+    first, second = case.run(model), case.run(model)
+    assert first.mean_reward == second.mean_reward < 0
