@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, get_args
 
 import gym_electric_motor as gem
 import gymnasium as gym
@@ -23,8 +23,11 @@ from gym_electric_motor.random_component import RandomComponent
 from envs.errors import InputError
 from envs.wrappers import check_action
 
-Solver = Literal["euler", "dopri5"]
-SOLVERS: tuple[str, ...] = ("euler", "dopri5")
+Solver = Literal["dopri5", "euler"]
+# dopri5 (GEM's scipy default) by measurement on the 10 000-step PI test: within 2e-9 A of a
+# tightly integrated run, where forward Euler at ts is off by up to 3.4 A in transients; Euler is
+# only ~1.4x faster, which is nothing next to an agent's update cost (SPEC section 8).
+SOLVERS: tuple[str, ...] = get_args(Solver)
 
 
 @dataclass(frozen=True)
@@ -46,9 +49,14 @@ class DriveParams:
     ts_s: float = 1e-4
 
     @property
+    def omega_mech(self) -> float:
+        """Mechanical angular speed of the constant-speed load [rad/s]."""
+        return self.speed_rpm * 2.0 * math.pi / 60.0
+
+    @property
     def omega_el(self) -> float:
-        """Electrical angular speed at the constant load speed [rad/s]."""
-        return self.pole_pairs * self.speed_rpm * 2.0 * math.pi / 60.0
+        """Electrical angular speed [rad/s]."""
+        return self.pole_pairs * self.omega_mech
 
     @property
     def u_action(self) -> float:
@@ -137,7 +145,7 @@ class CurrentTrackingReward(gem.RewardFunction):
         return current_tracking_reward(reference[self._indices], state[self._indices], 0.0)
 
 
-def make_gem_env(references: CurrentReferenceGenerator, solver: Solver = "euler",
+def make_gem_env(references: CurrentReferenceGenerator, solver: Solver = "dopri5",
                  params: DriveParams = DriveParams()) -> gem.core.ElectricMotorEnvironment:
     """GEM's continuous PMSM current-control env with the paper's motor, dq-voltage actions.
 
@@ -160,7 +168,7 @@ def make_gem_env(references: CurrentReferenceGenerator, solver: Solver = "euler"
         supply=IdealVoltageSupply(u_nominal=p.u_supply),
         converter=ContB6BridgeConverter(tau=p.ts_s),
         motor=motor,
-        load=ConstantSpeedLoad(omega_fixed=p.speed_rpm * 2.0 * math.pi / 60.0),
+        load=ConstantSpeedLoad(omega_fixed=p.omega_mech),
         ode_solver=EulerSolver() if solver == "euler" else ScipyOdeSolver("dopri5"),
         reference_generator=references,
         reward_function=CurrentTrackingReward(),
@@ -177,9 +185,10 @@ def make_gem_env(references: CurrentReferenceGenerator, solver: Solver = "euler"
 class DriveEnv(gym.Env):
     """PMSM current control in the rotor-fixed dq frame, normalised.
 
-    Observation (float32): [i_dq / i_lim (2), i*_dq / i_lim (2)]; i* is the reference the next
-    step is scored against. Action: dq voltage in [-1, 1]^2 (1 = u_supply / 2), clipped to the
-    box, applied one step later (dead time; zeros first). Reward: `current_tracking_reward` with
+    Observation (`observation_dtype`, float32 by default): [i_dq / i_lim (2), i*_dq / i_lim (2)];
+    i* is the reference the next step is scored against. Action: dq voltage in [-1, 1]^2
+    (1 = u_supply / 2), clipped to the box, applied one step later (dead time; zeros first;
+    GEM's converter further clips each phase to +-u_supply / 2). Reward: `current_tracking_reward` with
     discount `reward_gamma`; no measurement noise, so `info["reward_noise_free"]` equals
     `info["reward_task"]`. Episodes end by truncation after `episode_steps`.
 
@@ -193,8 +202,8 @@ class DriveEnv(gym.Env):
     n_tracked = 2
 
     def __init__(self, episode_steps: int = 1000, reward_gamma: float = 0.0, random_references: bool = True,
-                 references: np.ndarray | None = None, block_steps: int = 500, solver: Solver = "euler",
-                 params: DriveParams = DriveParams()):
+                 references: np.ndarray | None = None, block_steps: int = 500, solver: Solver = "dopri5",
+                 observation_dtype: type[np.floating] = np.float32, params: DriveParams = DriveParams()):
         if episode_steps < 1:
             raise InputError(f"episode_steps must be >= 1, got {episode_steps}")
         if random_references == (references is not None):
@@ -209,7 +218,8 @@ class DriveEnv(gym.Env):
         self._i_idx = [names.index("i_sd"), names.index("i_sq")]
         self._u_idx = [names.index("u_sd"), names.index("u_sq")]
         self._limits = self.gem_env.physical_system.limits
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float32)
+        self.observation_dtype = observation_dtype
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(4,), dtype=observation_dtype)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         self.steps = 0
 
@@ -219,7 +229,7 @@ class DriveEnv(gym.Env):
         # GEM reseeds itself from OS entropy on every unseeded reset; a seed from our stream keeps runs reproducible
         (state, reference), _ = self.gem_env.reset(seed=int(self.np_random.integers(0, 2**63)))
         i_dq = state[self._i_idx]
-        obs = np.concatenate([i_dq, reference]).astype(np.float32)
+        obs = np.concatenate([i_dq, reference]).astype(self.observation_dtype)
         return obs, {"i_dq": i_dq * self.params.i_lim, "i_ref_dq": reference * self.params.i_lim}
 
     def step(self, action: np.ndarray):
@@ -235,5 +245,5 @@ class DriveEnv(gym.Env):
             "reward_noise_free": reward_task,
         }
         self.steps += 1
-        obs = np.concatenate([i_dq, next_reference]).astype(np.float32)
+        obs = np.concatenate([i_dq, next_reference]).astype(self.observation_dtype)
         return obs, reward_task * (1.0 - self.reward_gamma), False, self.steps >= self.episode_steps, info

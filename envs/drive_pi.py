@@ -1,8 +1,9 @@
 """Drive PI baseline: dq current PI by the symmetrical optimum with back-EMF decoupling (SPEC section 3).
 
-gym-electric-motor's controller package (gem_controllers) designs the same controller (its PI
-current stage: Kp = L / (a tau), Ki = Kp / (a^2 tau), a = 4, plus an EMF feedforward stage),
-but in 3.0.3 it only runs on a dq-action env after patches; these few lines give the same numbers.
+gym-electric-motor 3.0.3 ships a controller package (gem_controllers) whose PI current stage
+designs the same gains (Kp = L / (a tau), Ki = Kp / (a^2 tau), a = 4) plus an EMF feedforward,
+but it does not run here: it fails to import without the separate control_block_diagram package,
+and SPEC notes it only runs on the dq-action env after patches. These few lines replace it.
 """
 from __future__ import annotations
 
@@ -21,10 +22,15 @@ class SymmetricalOptimum:
     a: float = 4.0
     tau_s: float = 1e-4
 
+    @property
+    def reset_time_s(self) -> float:
+        """T_n = a^2 tau [s]."""
+        return self.a**2 * self.tau_s
+
     def gains(self, inductance_h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Kp = L / (a tau) [V/A] and Ki = Kp / T_n with reset time T_n = a^2 tau [V/(A s)]."""
+        """Kp = L / (a tau) [V/A] and Ki = Kp / T_n [V/(A s)] per axis."""
         kp = np.asarray(inductance_h, dtype=float) / (self.a * self.tau_s)
-        return kp, kp / (self.a**2 * self.tau_s)
+        return kp, kp / self.reset_time_s
 
 
 class DrivePI:
@@ -34,16 +40,18 @@ class DrivePI:
     axis to the converter's +-u_supply/2 and returned normalised to [-1, 1]. The feedforward uses
     the electrical speed of the constant-speed load: the speed is a fixed operating point of this
     benchmark and the observation does not carry it.
-    Anti-windup: back-calculation on the limited total voltage with gain 1/T_n [1/s].
+    Anti-windup: back-calculation on the limited total voltage with gain `anti_windup_gain` [1/s];
+    by default 1/T_n, the textbook tracking time constant of a PI (T_t = T_n).
     """
 
-    def __init__(self, params: DriveParams = DriveParams(), design: SymmetricalOptimum | None = None):
+    def __init__(self, params: DriveParams = DriveParams(), design: SymmetricalOptimum | None = None,
+                 anti_windup_gain: float | None = None):
         self.params = params
         self.design = design or SymmetricalOptimum(tau_s=params.ts_s)
         self.kp, self.ki = self.design.gains(np.array([params.l_d_h, params.l_q_h]))
-        reset_time_s = self.design.a**2 * self.design.tau_s
+        self.anti_windup_gain = 1.0 / self.design.reset_time_s if anti_windup_gain is None else anti_windup_gain
         # PIAxes broadcasts, so the per-axis gains [d, q] go in as arrays
-        self.current_loop = PIAxes(self.kp, self.ki, params.u_action, 1.0 / reset_time_s, params.ts_s, 2)
+        self.current_loop = PIAxes(self.kp, self.ki, params.u_action, self.anti_windup_gain, params.ts_s, 2)
 
     def reset(self) -> None:
         self.current_loop.reset()
@@ -54,6 +62,7 @@ class DrivePI:
         return p.omega_el * np.array([-p.l_q_h * i_dq[1], p.l_d_h * i_dq[0] + p.psi_p_wb])
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, dtype=float)
         i_lim = self.params.i_lim
         i_dq, i_ref_dq = obs[0:2] * i_lim, obs[2:4] * i_lim
         feedforward = self.feedforward_v(i_dq)

@@ -13,6 +13,9 @@ def register(subparsers) -> None:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--env", default="grid", choices=("grid", "drive"), help="benchmark")
     parser.add_argument("--controller", default="pi", choices=("pi",), help="baseline controller")
+    parser.add_argument("--agent", metavar="DIR",
+                        help="a trained agent's run directory (sec-hpo train --out); its stored config gives "
+                             "the benchmark, and --env and --controller are not used")
     parser.add_argument("--testcase", default="steady-state",
                         help="grid: steady-state, load-steps, validation, hpo; drive: steady-state, "
                              "references, reference-changes")
@@ -35,17 +38,24 @@ def run(args: argparse.Namespace) -> int:
     from envs.errors import InputError
     from envs.testcases import get_test_case
 
+    if args.agent:
+        from hpo.evaluation import load_agent
+        agent = load_agent(args.agent)
+        benchmark, controller = agent.benchmark, agent.controller()
+        label = f"{benchmark} {agent.record['method']} agent {args.agent}"
+    else:
+        benchmark, controller = args.env, make_baseline(args.env, args.controller)
+        label = f"{args.env} {args.controller}"
     if args.load_profile:
-        if args.env != "grid":
+        if benchmark != "grid":
             raise InputError("--load-profile is for the grid benchmark only")
         case = get_test_case("grid", "profile", path=args.load_profile)
     else:
-        case = get_test_case(args.env, args.testcase)
-    controller = make_baseline(args.env, args.controller)
+        case = get_test_case(benchmark, args.testcase)
     result = case.run(controller, trace=bool(args.trace))
     if args.trace:
         result.trace.to_csv(args.trace, index=False)
-    print_result(result, as_json=args.json, label=f"{args.env} {args.controller}")
+    print_result(result, as_json=args.json, label=label)
     return 0
 
 
@@ -54,7 +64,7 @@ def print_result(result, as_json: bool, label: str) -> None:
     if as_json:
         print(json.dumps(summary))
         return
-    print(f"{label} on {result.test_case}: mean reward {result.mean_reward:.5f} "
-          f"(noise-free {result.mean_reward_noise_free:.5f})")
+    print(f"{label} on {result.test_case}: mean reward {result.mean_reward:.5g} "
+          f"(noise-free {result.mean_reward_noise_free:.5g})")
     for name, value in result.window_rewards.items():
-        print(f"  window {name}: {value:.5f}")
+        print(f"  window {name}: {value:.5g}")

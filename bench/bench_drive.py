@@ -1,0 +1,58 @@
+"""Drive env speed per GEM ODE solver (SEC-wrapped single env, what training steps) and how far
+the solvers' trajectories differ on the 10 000-step PI test (the measurement behind the default)."""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from envs.drive import SOLVERS, DriveEnv
+from envs.drive_cases import BLOCK_STEPS, stored_references
+from envs.drive_pi import DrivePI
+from envs.factory import wrap_for_agent
+from envs.wrappers import SecConfig
+
+
+def wrapped_env_steps_per_s(steps: int, solver: str) -> float:
+    env = wrap_for_agent(DriveEnv(episode_steps=1000, reward_gamma=0.946, solver=solver),
+                         past_measurements=5, sec=SecConfig(total_steps=steps))
+    env.reset(seed=0)
+    actions = np.random.default_rng(0).uniform(-0.3, 0.3, size=(steps, 4)).astype(np.float32)
+    start = time.perf_counter()
+    for k in range(steps):
+        if env.step(actions[k])[3]:
+            env.reset()
+    return steps / (time.perf_counter() - start)
+
+
+def pi_test_currents(solver: str) -> np.ndarray:
+    """i_dq [A] of the PI over the 20-reference test, (10 000, 2)."""
+    references = stored_references()
+    env = DriveEnv(episode_steps=len(references) * BLOCK_STEPS, random_references=False, references=references,
+                   solver=solver, observation_dtype=np.float64)
+    controller = DrivePI()
+    obs, _ = env.reset(seed=0)
+    currents = []
+    for _ in range(env.episode_steps):
+        obs, _, _, _, info = env.step(controller(obs))
+        currents.append(info["i_dq"])
+    return np.array(currents)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--steps", type=int, default=20_000)
+    args = parser.parse_args(argv or [])
+    for solver in SOLVERS:
+        print(f"SEC-wrapped drive env (xi = 5), solver {solver}: "
+              f"{wrapped_env_steps_per_s(args.steps, solver):,.0f} env steps/s")
+    reference, other = (pi_test_currents(solver) for solver in SOLVERS)
+    deviation = np.abs(other - reference)
+    print(f"PI 10 000-step test, {SOLVERS[1]} vs {SOLVERS[0]}: max |delta i_dq| {deviation.max():.3g} A, "
+          f"rms {np.sqrt((deviation**2).mean()):.3g} A")
+
+
+if __name__ == "__main__":
+    import sys
+    main(sys.argv[1:])

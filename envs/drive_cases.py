@@ -1,0 +1,104 @@
+"""The drive benchmark's test cases (SPEC sections 3 and 5); the reference set is fixed data.
+
+All three run the paper's 10 000-step test: 20 references from a state-space-coverage design
+(DESSCA), 500 steps each, one continuous episode from zero. Every step is scored against the
+reference active during that step.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from envs.drive import DriveEnv, check_references
+from envs.errors import InputError
+from envs.load import package_data
+from envs.testcases import BlockMetric, TestCase, register
+
+TEST_SEED = 30_001           # the episodes are deterministic; the seed only keeps the interface uniform
+BLOCK_STEPS, STEADY_STATE_SKIP_STEPS = 500, 200
+TEST_REFERENCES = 20         # the paper's test uses the first 20 of the authors' 50 DESSCA references
+DESSCA_SEED = 30_002
+
+# Our reference-change windows (the paper's are unknown; SPEC section 5): 20 steps before to 180
+# after a change, i.e. the transient the steady-state metric skips. The largest, the median and
+# the smallest of the 19 changes by the length of the reference jump.
+REFERENCE_CHANGE_WINDOWS = {
+    "change_large_at_8000": (8000 - 20, 8000 + 180),
+    "change_medium_at_8500": (8500 - 20, 8500 + 180),
+    "change_small_at_5500": (5500 - 20, 5500 + 180),
+}
+
+
+def stored_references() -> np.ndarray:
+    """The stored set: (20, 2) normalised [i*_sd, i*_sq], the authors' DESSCA references."""
+    frame = pd.read_csv(package_data("drive_test_references.csv"))
+    return check_references(frame[["i_sd_ref", "i_sq_ref"]].to_numpy(dtype=float)[:TEST_REFERENCES])
+
+
+def feasible_reference_density(x: np.ndarray) -> np.ndarray:
+    """Uniform density on the half disc i_sd <= 0, i_sd^2 + i_sq^2 <= 1 (currents within the limit).
+
+    `x` has shape (2, ...) = [i_sd, i_sq]; the stored references all lie in this region.
+    """
+    x = np.asarray(x, dtype=float)
+    inside = (x[0] <= 0.0) & (x[0] ** 2 + x[1] ** 2 <= 1.0)
+    return inside / (np.pi / 2.0)
+
+
+def draw_references(n: int = TEST_REFERENCES, seed: int = DESSCA_SEED) -> np.ndarray:
+    """A new (n, 2) reference set from DESSCA (Schenke and Wallscheid), reproducible from `seed`.
+
+    Each reference is placed where the coverage of the ones before falls furthest below the
+    feasible-region density. DESSCA's optimiser draws from numpy's global generator, so it is
+    seeded here and restored afterwards.
+    """
+    if n < 1:
+        raise InputError(f"number of references must be >= 1, got {n}")
+    from dessca import DesscaModel  # optional heavy import (kalepy, pyswarms)
+
+    saved = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        model = DesscaModel(box_constraints=[[-1.0, 0.0], [-1.0, 1.0]], reference_pdf=feasible_reference_density)
+        references = []
+        for _ in range(n):
+            sample = model.sample_optimally()
+            model.update_coverage_pdf(np.reshape(sample, (-1, 1)))
+            references.append(sample)
+    finally:
+        np.random.set_state(saved)
+    return check_references(np.array(references))
+
+
+def reference_test_env(references: np.ndarray) -> DriveEnv:
+    """One episode over `references` (each held BLOCK_STEPS) from zero.
+
+    Observations are float64 here: the float32 rounding of the measurement alone would cost a
+    controller ~1e-4 on the steady-state metric (25x the PI's control error); agents see float32
+    either way through their feature wrapper.
+    """
+    return DriveEnv(episode_steps=len(references) * BLOCK_STEPS, random_references=False, references=references,
+                    block_steps=BLOCK_STEPS, observation_dtype=np.float64)
+
+
+def _test_case(name: str, description: str, **scoring) -> TestCase:
+    references = stored_references()
+    return TestCase(name, "drive", lambda: reference_test_env(references), [TEST_SEED],
+                    description=description, **scoring)
+
+
+@register("drive", "references")
+def references_test() -> TestCase:
+    return _test_case("references", "20 DESSCA references x 500 steps, one episode from zero, every step scored")
+
+
+@register("drive", "steady-state")
+def steady_state() -> TestCase:
+    return _test_case("steady-state", "20 DESSCA references x 500 steps, one episode from zero, skip 200 per block",
+                      metric=BlockMetric(BLOCK_STEPS, STEADY_STATE_SKIP_STEPS))
+
+
+@register("drive", "reference-changes")
+def reference_changes() -> TestCase:
+    return _test_case("reference-changes", "the 20-reference episode with three reference-change windows",
+                      windows=REFERENCE_CHANGE_WINDOWS)
