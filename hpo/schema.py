@@ -10,7 +10,7 @@ defaults and raises `InputError` naming the field and its allowed range. Step-va
 (decay starts and ends, the buffer size) are fractions of the training budget N, so a config
 transfers across budgets; episode length, train frequency and learning starts are env steps.
 
-Run file (YAML, `studies/*.yaml`; every key optional):
+Run file (YAML; studies/paper_*, authors_*, small_*.yaml; every key optional):
 
     benchmark: grid          # grid | drive
     method: sec-ddpg         # sec-ddpg | ddpg
@@ -20,15 +20,15 @@ Run file (YAML, `studies/*.yaml`; every key optional):
       critic_layers: 2
       critic_neurons: 64
 
-`read_run_file(path)` validates it and returns a `RunSpec`; `paper_config` is the paper's
-configuration, `authors_config` the one the authors' code effectively ran (SPEC sections 1, 4).
+`read_run_file(path)` validates it and returns a `RunSpec`. `paper_config` is the paper's
+configuration; studies/authors_*.yaml hold what the authors' code effectively ran.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Callable, Literal
 
 from envs.errors import InputError
 from envs.factory import BENCHMARKS
@@ -42,7 +42,6 @@ ALL_ALGOS = frozenset(ALGOS)
 NOISE_ALGOS = frozenset({"ddpg", "td3"})
 
 PAPER_STEPS = 5_000_000      # the paper's N
-AUTHORS_STEPS = 500_000      # what the authors' code ran
 MIN_BUFFER_SAMPLES = 20_000  # the table's lower bound of the replay buffer
 
 
@@ -100,6 +99,8 @@ def _number(name: str, value: Any) -> float:
     return number
 
 
+# Search scales: log where SPEC section 4 says so, and for the final learning rate (its range
+# spans 12 decades); linear otherwise, as the table gives them.
 _FIELDS = [
     Field("episode_steps", "int", 2811, "episode length K", "K", 1, 5000, unit="env steps"),
     Field("actor_slope", "float", 0.208, "LeakyReLU slope of the actor's hidden layers", "beta_mu",
@@ -114,7 +115,7 @@ _FIELDS = [
           1e-6, 5e-2, log=True),
     Field("lr_decay_start", "float", 0.275, "step where the linear learning-rate decay starts",
           "k_alpha0", 0.0, 1.0, unit="fraction of N"),
-    # the paper's 0.324 = 1.62e6 / 5e6; the authors' code ended at start + 0.324 (authors_config)
+    # the paper's 0.324 = 1.62e6 / 5e6; the authors' code ended at start + 0.324 (studies/authors_*)
     Field("lr_decay_end", "float", 0.324, "step where the decay reaches the final rate (>= start)",
           "k_alpha1", 0.0, 1.0, unit="fraction of N"),
     Field("final_learning_rate", "float", 3.13e-4, "learning rate after the decay (<= alpha)",
@@ -147,7 +148,7 @@ _FIELDS = [
     Field("penalty_i", "float", 1.13, "SEC penalty scale kappa_I on |u_I|", "kappa_I", 0.0, 2.0,
           methods=SEC_ONLY),
     Field("integrator_gain", "float", 0.31, "SEC integrator scale T_I", "T_I", 5e-3, 2.0, methods=SEC_ONLY),
-    # paper semantics: independent of T_I (the authors' code ran T_I * 0.66; authors_config)
+    # paper semantics: independent of T_I (the authors' code ran T_I * 0.661; studies/authors_*)
     Field("anti_windup_gain", "float", 0.66, "SEC anti-windup scale T_AW", "T_AW", 1e-5, 1.0,
           methods=SEC_ONLY),
     Field("past_measurements", "int", 5, "past measurements xi in the observation", "xi", 0, 50),
@@ -155,12 +156,6 @@ _FIELDS = [
           "k_start", 0, 100_000, unit="env steps", in_paper=False),
 ]
 FIELDS: dict[str, Field] = {f.name: f for f in _FIELDS}
-
-# The authors' code differed from the paper here (SPEC sections 1 and 4).
-AUTHORS_OVERRIDES = {
-    "lr_decay_end": FIELDS["lr_decay_start"].default + FIELDS["lr_decay_end"].default,
-    "anti_windup_gain": FIELDS["integrator_gain"].default * FIELDS["anti_windup_gain"].default,
-}
 
 
 def check_choice(name: str, value: Any, choices: tuple[str, ...]) -> str:
@@ -176,21 +171,26 @@ def fields_for(method: str, algo: str = "ddpg") -> list[Field]:
     return [f for f in _FIELDS if method in f.methods and algo in f.algos]
 
 
+def field_for(name: str, method: str, algo: str = "ddpg") -> Field:
+    """The field `name`; InputError if it is unknown or does not exist for `method`/`algo`."""
+    if name not in FIELDS:
+        raise InputError(f"unknown hyperparameter {name!r}; known: {', '.join(FIELDS)}")
+    f = FIELDS[name]
+    if method not in f.methods:
+        raise InputError(f"{name} is a SEC hyperparameter; it does not exist for method {method}")
+    if algo not in f.algos:
+        raise InputError(f"{name} is not used by algo {algo} (only by {', '.join(sorted(f.algos))})")
+    return f
+
+
 def validate(config: dict[str, Any], method: str, algo: str = "ddpg") -> dict[str, Any]:
     """The complete config for `method`/`algo`: values checked and converted, defaults filled in."""
     if not isinstance(config, dict):
         raise InputError(f"a config must be a mapping of hyperparameters, got {type(config).__name__}")
-    allowed = {f.name: f for f in fields_for(method, algo)}
+    fields = fields_for(method, algo)
     for name in config:
-        if name in allowed:
-            continue
-        if name not in FIELDS:
-            raise InputError(f"unknown hyperparameter {name!r}; known: {', '.join(FIELDS)}")
-        f = FIELDS[name]
-        if method not in f.methods:
-            raise InputError(f"{name} is a SEC hyperparameter; it does not exist for method {method}")
-        raise InputError(f"{name} is not used by algo {algo} (only {', '.join(sorted(f.algos))})")
-    out = {name: f.check(config[name]) if name in config else f.default for name, f in allowed.items()}
+        field_for(name, method, algo)
+    out = {f.name: f.check(config[f.name]) if f.name in config else f.default for f in fields}
     if out["lr_decay_end"] < out["lr_decay_start"]:
         raise InputError(f"lr_decay_end = {out['lr_decay_end']:g} must be in [lr_decay_start = "
                          f"{out['lr_decay_start']:g}, 1]")
@@ -206,13 +206,6 @@ def paper_config(benchmark: str, method: str, algo: str = "ddpg") -> dict[str, A
     return validate({}, method, algo)
 
 
-def authors_config(benchmark: str, method: str, algo: str = "ddpg") -> dict[str, Any]:
-    """What the authors' code effectively ran (with N = AUTHORS_STEPS)."""
-    config = paper_config(benchmark, method, algo)
-    config.update({k: v for k, v in AUTHORS_OVERRIDES.items() if k in config})
-    return validate(config, method, algo)
-
-
 def buffer_samples(buffer_fraction: float, total_steps: int) -> int:
     """Replay buffer capacity: the fraction of N, at least the table's 2e4, never more than N."""
     return int(min(total_steps, max(MIN_BUFFER_SAMPLES, round(buffer_fraction * total_steps))))
@@ -225,7 +218,7 @@ def buffer_samples(buffer_fraction: float, total_steps: int) -> int:
 
 @dataclass(frozen=True)
 class DerivedParam:
-    """A search parameter standing in for `field` whose range depends on `base`."""
+    """Search parameter `name` in [low, high] standing in for `field`: field = combine(value, base)."""
 
     name: str
     field: str
@@ -233,19 +226,18 @@ class DerivedParam:
     low: float
     high: float
     log: bool
-
-    def to_field(self, value: float, base_value: float) -> float:
-        if self.field == "lr_decay_end":
-            return base_value + value * (1.0 - base_value)
-        return max(FIELDS["final_learning_rate"].low, base_value * value)
+    combine: Callable[[float, float], float]
 
 
-DERIVED = {
-    "lr_decay_end": DerivedParam("lr_decay_duration", "lr_decay_end", "lr_decay_start", 0.0, 1.0, False),
-    "final_learning_rate": DerivedParam("final_lr_ratio", "final_learning_rate", "learning_rate",
-                                        FIELDS["final_learning_rate"].low / FIELDS["learning_rate"].high,
-                                        1.0, True),
-}
+_FINAL_LR = FIELDS["final_learning_rate"]
+DERIVED = {d.name: d for d in (
+    DerivedParam("lr_decay_duration", "lr_decay_end", "lr_decay_start", 0.0, 1.0, False,
+                 lambda duration, start: start + duration * (1.0 - start)),
+    DerivedParam("final_lr_ratio", "final_learning_rate", "learning_rate",
+                 _FINAL_LR.low / FIELDS["learning_rate"].high, 1.0, True,
+                 lambda ratio, alpha: max(_FINAL_LR.low, ratio * alpha)),
+)}
+_DERIVED_BY_FIELD = {d.field: d for d in DERIVED.values()}
 
 
 def search_fields(method: str, algo: str = "ddpg") -> list[str]:
@@ -259,24 +251,19 @@ def suggest(trial, method: str, searched: list[str] | None = None, fixed: dict[s
 
     `searched` defaults to the paper's search space; `fixed` sets other fields (the rest keep
     their defaults). lr_decay_end and final_learning_rate appear in `trial.params` as
-    lr_decay_duration and final_lr_ratio (see `config_from_params`).
+    lr_decay_duration and final_lr_ratio (`config_from_params` maps params back to a config).
     """
     fixed = dict(fixed or {})
-    searched = list(search_fields(method, algo) if searched is None else searched)
-    allowed = {f.name: f for f in fields_for(method, algo)}
-    for name in searched:
-        if name not in allowed:
-            validate({name: FIELDS[name].default} if name in FIELDS else {name: None}, method, algo)
-        if name in fixed:
-            raise InputError(f"{name} is both searched and fixed")
+    searched = search_fields(method, algo) if searched is None else list(searched)
     params = {}
     for name in searched:
-        if name in DERIVED:
-            d = DERIVED[name]
+        f = field_for(name, method, algo)
+        if name in fixed:
+            raise InputError(f"{name} is both searched and fixed")
+        if name in _DERIVED_BY_FIELD:
+            d = _DERIVED_BY_FIELD[name]
             params[d.name] = trial.suggest_float(d.name, d.low, d.high, log=d.log)
-            continue
-        f = allowed[name]
-        if f.kind == "categorical":
+        elif f.kind == "categorical":
             params[name] = trial.suggest_categorical(name, list(f.choices))
         elif f.kind == "int":
             params[name] = trial.suggest_int(name, int(f.low), int(f.high), log=f.log)
@@ -287,18 +274,13 @@ def suggest(trial, method: str, searched: list[str] | None = None, fixed: dict[s
 
 def config_from_params(params: dict[str, Any], method: str, fixed: dict[str, Any] | None = None,
                        algo: str = "ddpg") -> dict[str, Any]:
-    """The validated config of a trial's `params` (as `suggest` asked for them) plus `fixed`."""
-    config = dict(fixed or {})
-    derived = {d.name: d for d in DERIVED.values()}
+    """The validated config of a trial's `params` (as `suggest` named them) plus `fixed`."""
+    config = {**(fixed or {}), **{k: v for k, v in params.items() if k not in DERIVED}}
     for name, value in params.items():
-        if name not in derived:
-            config[name] = value
-    defaults = validate(dict(config, lr_decay_end=1.0, final_learning_rate=FIELDS["final_learning_rate"].low)
-                        if any(n in derived for n in params) else config, method, algo)
-    for name, value in params.items():
-        if name in derived:
-            d = derived[name]
-            config[d.field] = d.to_field(value, defaults[d.base])
+        if name in DERIVED:
+            d = DERIVED[name]
+            base = FIELDS[d.base].check(config.get(d.base, FIELDS[d.base].default))
+            config[d.field] = d.combine(float(value), base)
     return validate(config, method, algo)
 
 
@@ -325,7 +307,7 @@ class RunSpec:
         self.config = validate(self.config, self.method, self.algo)
 
 
-RUN_KEYS = ("benchmark", "method", "algo", "steps", "config")
+RUN_FILE_KEYS = ("benchmark", "method", "algo", "steps", "config")
 
 
 def read_run_file(path: str | Path, **overrides: Any) -> RunSpec:
@@ -343,10 +325,10 @@ def read_run_file(path: str | Path, **overrides: Any) -> RunSpec:
     except yaml.YAMLError as exc:
         raise InputError(f"{path}: not valid YAML ({exc.__class__.__name__})") from None
     if not isinstance(data, dict):
-        raise InputError(f"{path}: a run file is a mapping with keys {', '.join(RUN_KEYS)}")
-    unknown = sorted(set(data) - set(RUN_KEYS))
+        raise InputError(f"{path}: a run file is a mapping with keys {', '.join(RUN_FILE_KEYS)}")
+    unknown = sorted(set(data) - set(RUN_FILE_KEYS))
     if unknown:
-        raise InputError(f"{path}: unknown key {unknown[0]!r}; allowed: {', '.join(RUN_KEYS)}")
+        raise InputError(f"{path}: unknown key {unknown[0]!r}; allowed: {', '.join(RUN_FILE_KEYS)}")
     config = data.get("config") or {}
     if not isinstance(config, dict):
         raise InputError(f"{path}: config must be a mapping of hyperparameters")

@@ -1,0 +1,82 @@
+"""Trained agents on the benchmarks' test cases (envs.testcases), deterministic policy.
+
+`AgentController` adapts an SB3 model to the test-case controller interface: it wraps the test
+case's plant env in the agent's own stack (SEC with the trained T_I, T_AW and no penalties, then
+the features with the trained xi) and maps observations to the policy's deterministic action.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+
+from envs.factory import wrap_for_agent
+from envs.testcases import TestCase, TestResult, get_test_case
+from hpo import agents
+from hpo.training import read_run_record
+
+
+class AgentController:
+    """obs -> deterministic action of `model`; `wrap_env` builds the agent's env stack."""
+
+    def __init__(self, model: OffPolicyAlgorithm, config: dict[str, Any], method: str):
+        self.policy = model.policy
+        self.config, self.method = config, method
+
+    def wrap_env(self, env: gym.Env) -> gym.Env:
+        # total_steps = 0: the SEC penalties are a training device and are off in evaluation
+        return wrap_for_agent(env, past_measurements=self.config["past_measurements"],
+                              sec=agents.sec_config(self.config, self.method, total_steps=0))
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        # what model.predict(obs, deterministic=True) computes, without its per-call checks (3x faster)
+        with torch.no_grad():
+            action = self.policy(torch.as_tensor(obs, dtype=torch.float32)[None], deterministic=True)
+        return self.policy.unscale_action(action.cpu().numpy()[0])
+
+
+@dataclass
+class Agent:
+    """A trained agent loaded from its run directory."""
+
+    model: OffPolicyAlgorithm
+    record: dict[str, Any]      # config.json: benchmark, method, algo, seed, steps, config, ...
+    run_dir: Path
+
+    @property
+    def benchmark(self) -> str:
+        return self.record["benchmark"]
+
+    def controller(self) -> AgentController:
+        return AgentController(self.model, self.record["config"], self.record["method"])
+
+
+def load_agent(run_dir: str | Path, device: str = "cpu") -> Agent:
+    run_dir = Path(run_dir)
+    record = read_run_record(run_dir)
+    model_path = run_dir / "model.zip"
+    if not model_path.is_file():
+        raise FileNotFoundError(2, "no such file (the run has not finished; resume it first)", str(model_path))
+    return Agent(agents.load_model(model_path, record["algo"], device=device), record, run_dir)
+
+
+def evaluate_model(model: OffPolicyAlgorithm, run_config: dict[str, Any], test_case: TestCase | str,
+                   trace: bool = False) -> TestResult:
+    """Score `model` on a test case (a TestCase or its name for the run's benchmark).
+
+    `run_config` is the run record (config.json, or the same keys: benchmark, method, config).
+    """
+    if isinstance(test_case, str):
+        test_case = get_test_case(run_config["benchmark"], test_case)
+    controller = AgentController(model, run_config["config"], run_config["method"])
+    return test_case.run(controller, trace=trace)
+
+
+def evaluate_agent(run_dir: str | Path, test_case: TestCase | str, trace: bool = False) -> TestResult:
+    agent = load_agent(run_dir)
+    return evaluate_model(agent.model, agent.record, test_case, trace=trace)

@@ -1,0 +1,9 @@
+# What the authors' code effectively ran for plain DDPG on the drive (SPEC section 4): N = 5e5
+# instead of 5e6 and the learning-rate decay ended at start + 0.324. Everything else is the
+# paper's best.
+benchmark: drive
+method: ddpg
+algo: ddpg
+steps: 500000
+config:
+  lr_decay_end: 0.599

@@ -1,0 +1,11 @@
+# What the authors' code effectively ran for SEC-DDPG on the drive (SPEC sections 1 and 4):
+# N = 5e5 instead of 5e6, the learning-rate decay ended at start + 0.324, and T_AW was
+# multiplied by their unrounded T_I (0.311 * 0.661). Everything else is the paper's best.
+benchmark: drive
+method: sec-ddpg
+algo: ddpg
+steps: 500000
+config:
+  lr_decay_end: 0.599
+  integrator_gain: 0.311
+  anti_windup_gain: 0.2056

@@ -1,0 +1,8 @@
+# The paper's sec-ddpg configuration for the grid benchmark (SPEC section 4, "best" column).
+# Every hyperparameter keeps its schema default, which is the paper's best (hpo/schema.py; the
+# paper tuned on the grid and reused the values on the drive). N = 5e6 as in the paper.
+benchmark: grid
+method: sec-ddpg
+algo: ddpg
+steps: 5000000
+config: {}
