@@ -20,17 +20,15 @@ def pi_baseline_table(out: Path) -> Path:
 
     from envs.pi import GridCascadePI
     from envs.testcases import get_test_case
+    from reports.tables import write_table
 
     rows = []
     names = ["steady-state", "load-steps", "validation", "hpo"]
     for name in tqdm(names, desc="grid PI test cases", unit="case"):
         rows.append(get_test_case("grid", name).run(GridCascadePI()).summary())
     table = pd.DataFrame(rows).set_index("test_case")
-    path = out / "grid_pi_baseline.csv"
-    table.to_csv(path)
-    (out / "grid_pi_baseline.md").write_text(table.to_markdown(floatfmt=".5f") + "\n")
     print(table.to_string(float_format=lambda v: f"{v:.5f}"))
-    return path
+    return write_table(table, out / "grid_pi_baseline")[1]
 
 
 def run(args: argparse.Namespace) -> int:
