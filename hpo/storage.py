@@ -1,0 +1,212 @@
+"""The one module that opens study storage: studies, sweeps and reports go through it.
+
+The storage URL is the only thing that changes between a laptop and a cluster. The default is
+an SQLite file in the working directory; `postgresql://user@host/db` works unchanged.
+
+SQLite is put in WAL mode (readers never block the writer; the mode is stored in the file) and
+every connection waits up to `BUSY_TIMEOUT_S` for a lock and syncs at WAL checkpoints only
+(synchronous=NORMAL: a crash of the machine may lose the last commits, never consistency; a
+killed process loses nothing). A call that still meets "database is locked" (SQLite can refuse
+without waiting, e.g. when two writers race on a read-then-write transaction) is retried with
+jittered exponential backoff.
+"""
+from __future__ import annotations
+
+import contextlib
+import functools
+import os
+import random
+import sqlite3
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Callable, TypeVar
+
+import optuna
+import sqlalchemy.event
+import sqlalchemy.exc
+from optuna.storages import BaseStorage, RDBStorage
+from optuna.storages._heartbeat import BaseHeartbeat
+from sqlalchemy.engine import make_url
+
+from envs.errors import InputError
+
+DEFAULT_FILE = "sec_hpo.db"
+BUSY_TIMEOUT_S = 30.0
+RETRY_ATTEMPTS = 10
+RETRY_BASE_S = 0.02          # first backoff; doubles per attempt (jittered), about 20 s in all
+SUPPORTED_DIALECTS = ("sqlite", "postgresql", "mysql")
+
+T = TypeVar("T")
+
+
+def default_url() -> str:
+    return f"sqlite:///{Path.cwd() / DEFAULT_FILE}"
+
+
+def resolve_url(url: str | None) -> str:
+    """The absolute form of a storage URL (None = the default file in the working directory).
+
+    A relative SQLite path is anchored at the working directory, so worker processes and a later
+    `resume` from elsewhere open the same file.
+    """
+    if url is None:
+        return default_url()
+    try:
+        parsed = make_url(url)
+    except sqlalchemy.exc.ArgumentError:
+        raise InputError(f"--storage: {url!r} is not a database URL (e.g. sqlite:///study.db, "
+                         "postgresql://user@host/db)") from None
+    if parsed.get_backend_name() not in SUPPORTED_DIALECTS:
+        raise InputError(f"--storage: unsupported database {parsed.get_backend_name()!r}; "
+                         f"choose one of {', '.join(SUPPORTED_DIALECTS)}")
+    if parsed.get_backend_name() != "sqlite":
+        return url
+    if not parsed.database or parsed.database == ":memory:":
+        raise InputError("--storage: an in-memory SQLite database cannot be shared by worker processes; "
+                         "give a file, e.g. sqlite:///study.db")
+    return parsed.set(database=str(Path(parsed.database).expanduser().absolute())).render_as_string(
+        hide_password=False)
+
+
+def sqlite_path(url: str) -> Path | None:
+    """The database file of an SQLite URL; None for server databases."""
+    parsed = make_url(url)
+    return Path(parsed.database) if parsed.get_backend_name() == "sqlite" else None
+
+
+def check_writable(url: str) -> None:
+    """Raise InputError unless the SQLite file of `url` can be created or written; creates nothing."""
+    path = sqlite_path(url)
+    if path is None:
+        return
+    if path.exists():
+        if not path.is_file() or not os.access(path, os.R_OK | os.W_OK):
+            raise InputError(f"--storage: {path} is not a writable file")
+        return
+    parent = path.parent
+    if not parent.is_dir():
+        problem = "is not a directory" if parent.exists() else "does not exist"
+        raise InputError(f"--storage: {parent} {problem}")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"--storage: directory {parent} is not writable")
+
+
+def is_locked_error(exc: BaseException | None) -> bool:
+    """Whether `exc` (or what it wraps: optuna re-raises SQLAlchemy errors) is SQLite's lock refusal."""
+    while exc is not None:
+        if "database is locked" in str(exc) or "database table is locked" in str(exc):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
+def is_schema_race(exc: BaseException | None) -> bool:
+    """Whether `exc` is another process creating optuna's tables at the same moment as this one."""
+    while exc is not None:
+        if isinstance(exc, (sqlalchemy.exc.IntegrityError, sqlite3.IntegrityError)) or "already exists" in str(exc):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
+def retry_locked(call: Callable[..., T], *args: Any, retry_if: Callable[[BaseException], bool] = is_locked_error,
+                 **kwargs: Any) -> T:
+    """`call(*args, **kwargs)`, retried with jittered exponential backoff while `retry_if(error)`
+    (default: the database is locked).
+
+    Safe because a refused SQLite transaction is rolled back whole: nothing was written.
+    """
+    for attempt in range(RETRY_ATTEMPTS):
+        try:
+            return call(*args, **kwargs)
+        except (sqlalchemy.exc.SQLAlchemyError, optuna.exceptions.StorageInternalError, sqlite3.Error) as exc:
+            if attempt == RETRY_ATTEMPTS - 1 or not retry_if(exc):
+                raise
+            time.sleep(RETRY_BASE_S * 2 ** attempt * random.uniform(0.5, 1.5))
+    raise AssertionError("unreachable")
+
+
+class RetryingRDBStorage(RDBStorage):
+    """RDBStorage whose every storage call is retried while SQLite reports 'database is locked'."""
+
+
+def _retrying(method: Callable[..., T]) -> Callable[..., T]:
+    @functools.wraps(method)
+    def call(self, *args, **kwargs):
+        return retry_locked(method, self, *args, **kwargs)
+    return call
+
+
+# every call of the storage interface optuna uses (trials, studies, heartbeats)
+for _name in sorted(BaseStorage.__abstractmethods__ | BaseHeartbeat.__abstractmethods__):
+    setattr(RetryingRDBStorage, _name, _retrying(getattr(RDBStorage, _name)))
+
+
+def _enable_wal(path: Path) -> None:
+    with contextlib.closing(sqlite3.connect(path, timeout=BUSY_TIMEOUT_S)) as connection:
+        connection.execute("PRAGMA journal_mode=WAL")
+
+
+def _sqlite_pragmas(connection: sqlite3.Connection, record) -> None:
+    # the busy timeout comes with the connect args; this setting is per connection
+    connection.execute("PRAGMA synchronous = NORMAL")
+
+
+def open_storage(url: str | None = None, *, create: bool = False, heartbeat_s: int | None = None,
+                 grace_s: int | None = None) -> RetryingRDBStorage:
+    """Open the storage at `url` (None = the default SQLite file in the working directory).
+
+    `create=False` refuses a missing SQLite file instead of making an empty one. `heartbeat_s`
+    and `grace_s` set optuna's trial heartbeat (hpo.lease.LeasePolicy.storage_options).
+    """
+    url = resolve_url(url)
+    path = sqlite_path(url)
+    engine_kwargs: dict[str, Any] = {}
+    if path is not None:
+        if not create and not path.exists():
+            raise InputError(f"--storage: no study database at {path}")
+        check_writable(url)
+        retry_locked(_enable_wal, path)
+        engine_kwargs["connect_args"] = {"timeout": BUSY_TIMEOUT_S}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        try:
+            # making the tables is idempotent, so losing a race with another process is retried
+            opened = retry_locked(RetryingRDBStorage, url, engine_kwargs=engine_kwargs,
+                                  heartbeat_interval=heartbeat_s, grace_period=grace_s,
+                                  retry_if=lambda exc: is_locked_error(exc) or is_schema_race(exc))
+        except (sqlalchemy.exc.OperationalError, optuna.exceptions.StorageInternalError) as exc:
+            raise InputError(f"--storage: cannot open {make_url(url).render_as_string()}: "
+                             f"{str(exc.__cause__ or exc).splitlines()[0]}") from None
+    if path is not None:
+        # optuna made the engine: attach the pragmas, then drop the connections it opened without them
+        sqlalchemy.event.listen(opened.engine, "connect", _sqlite_pragmas)
+        opened.engine.dispose()
+    return opened
+
+
+def study_names(storage: BaseStorage) -> list[str]:
+    return optuna.get_all_study_names(storage)
+
+
+def create_study(storage: BaseStorage, name: str) -> optuna.Study:
+    """A new study maximising the mean reward; refuses a name that exists."""
+    if name in study_names(storage):
+        raise InputError(f"study {name!r} already exists in {_where(storage)}; continue it with "
+                         f"`sec-hpo study resume {name}` or pick another --name")
+    return optuna.create_study(storage=storage, study_name=name, direction="maximize")
+
+
+def load_study(storage: BaseStorage, name: str, *, sampler: optuna.samplers.BaseSampler | None = None,
+               pruner: optuna.pruners.BasePruner | None = None) -> optuna.Study:
+    names = study_names(storage)
+    if name not in names:
+        known = ", ".join(names) if names else "none"
+        raise InputError(f"no study named {name!r} in {_where(storage)} (studies there: {known})")
+    return optuna.load_study(study_name=name, storage=storage, sampler=sampler, pruner=pruner)
+
+
+def _where(storage: BaseStorage) -> str:
+    url = getattr(storage, "url", None)
+    return make_url(url).render_as_string() if url else "the storage"

@@ -1,0 +1,130 @@
+"""`sec-hpo study`: launch, resume, inspect and export Optuna studies (hpo.studies).
+
+Every subcommand takes --storage URL (default: an SQLite file sec_hpo.db in the working
+directory); the same database opens in optuna-dashboard (`optuna-dashboard sqlite:///sec_hpo.db`).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+STORAGE_HELP = "database URL, e.g. sqlite:///study.db or postgresql://user@host/db (default: sqlite:///sec_hpo.db " \
+               "in the working directory)"
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "study", help="hyperparameter studies: launch, resume, status, export, best",
+        description="Optuna studies over the DDPG + SEC hyperparameters (or the grid PI's gains), run by "
+                    "parallel worker processes on one database. A study is defined by a YAML file under "
+                    "studies/ (format: hpo/studies.py).")
+    commands = parser.add_subparsers(dest="study_command", metavar="SUBCOMMAND", required=True)
+
+    launch = commands.add_parser("launch", help="create a study from a definition file and run it",
+                                 description="Create the study, then run worker processes until --trials "
+                                             "trials have finished (COMPLETE or PRUNED).")
+    launch.add_argument("definition", metavar="STUDY.yaml", help="study definition file")
+    launch.add_argument("--name", help="study name (default: the file's stem)")
+    launch.add_argument("--trials", type=int, help="finished trials to reach (default: the file's)")
+    launch.add_argument("--workers", type=int, help="worker processes (default: the file's)")
+    launch.add_argument("--enqueue-paper", action="store_true",
+                        help="run the paper's best configuration (pi: the authors' gains) as the first trial")
+    launch.set_defaults(func=run_launch)
+
+    resume = commands.add_parser("resume", help="continue a study (after a kill, or with a larger --trials)",
+                                 description="Fail and re-queue stale trials (dead workers), then run to the "
+                                             "budget. The definition is re-read from the file the study was "
+                                             "launched from; a changed search space or objective is refused.")
+    resume.add_argument("name", help="study name")
+    resume.add_argument("--trials", type=int, help="finished trials to reach (default: the definition's)")
+    resume.add_argument("--workers", type=int, help="worker processes (default: the definition's)")
+    resume.add_argument("--definition", metavar="STUDY.yaml", help="read the definition from this file")
+    resume.add_argument("--force", action="store_true", help="adopt a changed definition")
+    resume.set_defaults(func=run_resume)
+
+    status = commands.add_parser("status", help="trial counts, best trial, running and stale trials")
+    status.add_argument("name", help="study name")
+    status.set_defaults(func=run_status)
+
+    export = commands.add_parser("export", help="write the trials table (params, values, intermediate values, "
+                                                "seeds, durations)")
+    export.add_argument("name", help="study name")
+    export.add_argument("--format", required=True, choices=("csv", "parquet"), help="file format")
+    export.add_argument("--out", help="output file (default: NAME_trials.FORMAT)")
+    export.set_defaults(func=run_export)
+
+    best = commands.add_parser("best", help="write the best trial's configuration as a run file",
+                               description="Agents: a run file that `sec-hpo train --config` and seed sweeps "
+                                           "read. pi: the gains under `config`.")
+    best.add_argument("name", help="study name")
+    best.add_argument("--out", required=True, metavar="config.yaml", help="output file")
+    best.set_defaults(func=run_best)
+
+    for sub in (launch, resume, status, export, best):
+        sub.add_argument("--storage", metavar="URL", help=STORAGE_HELP)
+
+
+def _log_setup() -> None:
+    import logging
+
+    import optuna
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S", stream=sys.stdout)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+
+
+def _run_study(start, name: str, storage_url: str | None) -> int:
+    """Run `start()` (launch or resume); one readable line for a halted or interrupted study."""
+    from hpo import workers
+
+    _log_setup()
+    try:
+        result = start()
+    except workers.WorkerError as exc:
+        from hpo import studies
+        halted = studies.status(name, storage_url=storage_url).halted
+        print(f"sec-hpo: error: study {name} stopped: {halted or exc}; fix it, then "
+              f"`sec-hpo study resume {name}`", file=sys.stderr)
+        return 1
+    except workers.Interrupted as exc:
+        print(f"sec-hpo: interrupted by {exc}: running trials were failed and re-queued; continue with "
+              f"`sec-hpo study resume {name}`", file=sys.stderr)
+        return 130
+    print(result.text())
+    return 0
+
+
+def run_launch(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from hpo import studies
+    name = args.name if args.name is not None else Path(args.definition).stem
+    return _run_study(lambda: studies.launch(args.definition, name=name, storage_url=args.storage,
+                                             trials=args.trials, workers=args.workers,
+                                             enqueue_paper=args.enqueue_paper), name, args.storage)
+
+
+def run_resume(args: argparse.Namespace) -> int:
+    from hpo import studies
+    return _run_study(lambda: studies.resume(args.name, storage_url=args.storage, trials=args.trials,
+                                             workers=args.workers, definition_path=args.definition,
+                                             force=args.force), args.name, args.storage)
+
+
+def run_status(args: argparse.Namespace) -> int:
+    from hpo import studies
+    print(studies.status(args.name, storage_url=args.storage).text())
+    return 0
+
+
+def run_export(args: argparse.Namespace) -> int:
+    from hpo import studies
+    path = studies.export(args.name, fmt=args.format, out=args.out, storage_url=args.storage)
+    print(f"wrote {path}")
+    return 0
+
+
+def run_best(args: argparse.Namespace) -> int:
+    from hpo import studies
+    path = studies.best(args.name, out=args.out, storage_url=args.storage)
+    print(f"wrote {path}")
+    return 0

@@ -1,0 +1,278 @@
+"""Worker processes for studies and sweeps.
+
+`run_pool` starts one process per seed (spawned, one torch/BLAS thread each) that runs
+`target(Worker)` and waits for all of them. `run_trials` is the loop such a target runs over the
+trials of an Optuna study: it takes waiting trials (retries, enqueued ones) first, new ones while
+the budget of finished trials allows, records who runs each trial (hpo.lease.Holder) and its seed,
+and reaps stale trials before each one. The storage URL is all a worker needs, so a distributed
+executor can run the same target on other machines.
+
+Signals: the first SIGTERM or SIGINT ends the current trial as failed (re-queued with the same
+parameters) and the worker exits cleanly; outside a trial it only stops the loop.
+A code error (any exception the objective lets through) fails the trial, halts the study for every
+worker (`halted` study attr) and exits the worker with CODE_ERROR_EXIT; the pool then stops the others.
+"""
+from __future__ import annotations
+
+import contextlib
+import logging
+import multiprocessing
+import multiprocessing.connection
+import os
+import signal
+import sys
+import threading
+import time
+import traceback
+import warnings
+from dataclasses import dataclass
+from typing import Callable, Iterator, Sequence
+
+import optuna
+from optuna.trial import TrialState
+
+from hpo import lease
+
+log = logging.getLogger(__name__)
+
+CODE_ERROR_EXIT = 3
+FINISHED = (TrialState.COMPLETE, TrialState.PRUNED)
+HALTED_ATTR = "halted"          # study user attr: why the study stopped on a code error (None when not)
+ONE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+STOP_WAIT_S = 60.0              # how long the pool waits for stopped workers before killing them
+
+
+class Interrupted(KeyboardInterrupt):
+    """A stop signal arrived while a trial ran; optuna fails the trial like a KeyboardInterrupt."""
+
+
+class WorkerError(RuntimeError):
+    """A worker process stopped on a code error (its traceback went to stderr)."""
+
+
+@dataclass(frozen=True)
+class Worker:
+    index: int
+    seed: int
+
+
+class StopSignals:
+    """SIGTERM/SIGINT handling of one process: the first signal raises Interrupted inside
+    `interruptible()` (a running trial) and only sets `received` elsewhere; later ones are noted."""
+
+    _installed: StopSignals | None = None
+
+    def __init__(self) -> None:
+        self.received: str | None = None
+        self._armed = False
+
+    @classmethod
+    def install(cls) -> StopSignals:
+        """The process's handlers (installed once; only the main thread can receive signals)."""
+        if cls._installed is None:
+            cls._installed = cls()
+            if threading.current_thread() is threading.main_thread():
+                for signum in (signal.SIGTERM, signal.SIGINT):
+                    signal.signal(signum, cls._installed._handle)
+        return cls._installed
+
+    def _handle(self, signum: int, frame) -> None:
+        first = self.received is None
+        self.received = signal.Signals(signum).name
+        if first and self._armed:
+            self._armed = False
+            raise Interrupted(self.received)
+
+    @contextlib.contextmanager
+    def interruptible(self) -> Iterator[None]:
+        if self.received:
+            raise Interrupted(self.received)
+        self._armed = True
+        try:
+            yield
+        finally:
+            self._armed = False
+
+
+# --- the pool ---------------------------------------------------------------------------------
+
+def run_pool(target: Callable[[Worker], None], seeds: Sequence[int], *, name: str = "worker") -> None:
+    """Run `target(Worker(i, seeds[i]))` in one spawned process per seed, until all have exited.
+
+    `target` must be picklable (a module-level function or a functools.partial of one).
+    Raises WorkerError when a worker stopped on a code error (the others are stopped first) and
+    Interrupted when this process got SIGTERM/SIGINT (forwarded to the workers, which end their
+    trials as failed). A worker killed by a signal (SIGKILL, OOM) is logged; its trial is stale
+    and the next reap re-queues it.
+    """
+    context = multiprocessing.get_context("spawn")
+    with _environment(ONE_THREAD_ENV):
+        processes = [context.Process(target=_worker_main, args=(target, Worker(i, seed)), name=f"{name}-{i}")
+                     for i, seed in enumerate(seeds)]
+        for process in processes:
+            process.start()
+    stop: list[str] = []
+
+    def forward(signum: int, frame) -> None:
+        stop.append(signal.Signals(signum).name)
+        _terminate(processes)
+
+    previous = {signum: signal.signal(signum, forward) for signum in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        _wait(processes)
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+    if stop:
+        raise Interrupted(stop[0])
+    errors = [f"{process.name} (exit code {process.exitcode})" for process in processes if process.exitcode > 0]
+    if errors:
+        raise WorkerError(f"{', '.join(errors)} stopped on an error (traceback above)")
+
+
+def _wait(processes: list[multiprocessing.Process]) -> None:
+    """Wait for every process; after the first error exit, stop the rest (and kill after STOP_WAIT_S)."""
+    stopping_since: float | None = None
+    running = set(processes)
+    while running:
+        multiprocessing.connection.wait([p.sentinel for p in running], timeout=1.0)
+        for process in [p for p in running if not p.is_alive()]:
+            running.discard(process)
+            if process.exitcode < 0:
+                log.warning("%s (pid %d) was killed by %s; a trial it held will be re-queued", process.name,
+                            process.pid, signal.Signals(-process.exitcode).name)
+        if stopping_since is None and any(p.exitcode is not None and p.exitcode > 0 for p in processes):
+            stopping_since = time.monotonic()
+            _terminate(processes)
+        if stopping_since is not None and time.monotonic() - stopping_since > STOP_WAIT_S:
+            for process in running:
+                process.kill()
+    for process in processes:
+        process.join()
+
+
+def _terminate(processes: list[multiprocessing.Process]) -> None:
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+
+
+@contextlib.contextmanager
+def _environment(values: dict[str, str]) -> Iterator[None]:
+    """Set environment variables while the children are spawned (they inherit them)."""
+    saved = {key: os.environ.get(key) for key in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
+def _worker_main(target: Callable[[Worker], None], worker: Worker) -> None:
+    signals = StopSignals.install()
+    sys.stdout.reconfigure(line_buffering=True)
+    logging.basicConfig(level=logging.INFO, format=f"%(asctime)s w{worker.index} %(message)s",
+                        datefmt="%H:%M:%S", stream=sys.stdout)
+    optuna.logging.set_verbosity(optuna.logging.ERROR)
+    try:
+        target(worker)
+    except Interrupted:
+        pass
+    except Exception:
+        traceback.print_exc()
+        sys.stderr.flush()
+        sys.exit(CODE_ERROR_EXIT)
+    if signals.received:
+        log.info("stopped by %s", signals.received)
+
+
+# --- the trial loop -----------------------------------------------------------------------------
+
+def trial_counts(study: optuna.Study) -> dict[TrialState, int]:
+    counts = {state: 0 for state in TrialState}
+    for trial in study.get_trials(deepcopy=False):
+        counts[trial.state] += 1
+    return counts
+
+
+def wants_work(study: optuna.Study, budget: int) -> bool:
+    """Queued trials always run; a new one only while finished + running trials stay under budget."""
+    counts = trial_counts(study)
+    if counts[TrialState.WAITING]:
+        return True
+    return sum(counts[state] for state in FINISHED) + counts[TrialState.RUNNING] < budget
+
+
+def run_trials(worker: Worker, study: optuna.Study, objective: Callable[[optuna.Trial], float], *,
+               budget: int, policy: lease.LeasePolicy, base_seed: int, signals: StopSignals | None = None) -> None:
+    """Run trials of `study` until `budget` trials have finished, the study is halted or a stop
+    signal arrives (`signals`: default the process's SIGTERM/SIGINT handlers).
+    A trial without a `seed` user attr gets `base_seed + trial.number`."""
+    signals = signals or StopSignals.install()
+    holder = lease.Holder.current(worker.index)
+    while not signals.received:
+        lease.reap_stale(study, policy)
+        if study.user_attrs.get(HALTED_ATTR) or not wants_work(study, budget):
+            return
+        with warnings.catch_warnings():
+            # optuna's note that its heartbeat expects Study.optimize: hpo.lease beats here instead
+            warnings.simplefilter("ignore", UserWarning)
+            trial = study.ask()
+        try:
+            run_trial(study, trial, objective, holder=holder, signals=signals, base_seed=base_seed, policy=policy)
+        except optuna.exceptions.UpdateFinishedTrialError:
+            # another process failed the trial as stale while it ran (its holder looked dead, e.g.
+            # a remote worker paused past the grace period) and re-queued it: the retry owns it now
+            log.warning("trial %d was failed by another process while it ran; its result is dropped", trial.number)
+
+
+def run_trial(study: optuna.Study, trial: optuna.Trial, objective: Callable[[optuna.Trial], float], *,
+              holder: lease.Holder, signals: StopSignals, base_seed: int, policy: lease.LeasePolicy) -> None:
+    """Run `objective` on `trial` under a heartbeat and tell the outcome: COMPLETE (FAIL for a
+    NaN value), PRUNED, or FAIL with `fail_reason`. An interrupted trial and one that hit a code
+    error are re-queued and the exception re-raised; a code error also halts the study."""
+    for key, value in holder.attrs().items():
+        trial.set_user_attr(key, value)
+    if "seed" not in trial.user_attrs:
+        trial.set_user_attr("seed", base_seed + trial.number)
+    start = time.perf_counter()
+    with lease.heartbeat(study, trial, policy.heartbeat_s):
+        try:
+            with signals.interruptible():
+                value = objective(trial)
+        except optuna.TrialPruned as exc:
+            _finish(study, trial, start, TrialState.PRUNED, prune_reason=str(exc))
+        except KeyboardInterrupt:
+            reason = f"interrupted by {signals.received or 'SIGINT'}"
+            lease.requeue(study, _finish(study, trial, start, TrialState.FAIL, fail_reason=reason),
+                          policy=policy, reason=reason)
+            raise
+        except optuna.exceptions.UpdateFinishedTrialError:
+            raise
+        except Exception as exc:
+            error = f"{type(exc).__name__}: {exc}"
+            failed = _finish(study, trial, start, TrialState.FAIL, fail_reason=f"code error: {error}")
+            study.set_user_attr(HALTED_ATTR, f"trial {trial.number}: {error}")
+            lease.requeue(study, failed, policy=policy, reason="code error")
+            raise
+        else:
+            _finish(study, trial, start, TrialState.COMPLETE, value=value)
+
+
+def _finish(study: optuna.Study, trial: optuna.Trial, start: float, state: TrialState, value: float | None = None,
+            **attrs: str) -> optuna.trial.FrozenTrial:
+    seconds = time.perf_counter() - start
+    for key, text in {**attrs, "objective_s": seconds}.items():
+        trial.set_user_attr(key, text)
+    if state == TrialState.COMPLETE:
+        frozen = study.tell(trial, value, skip_if_finished=True)      # a NaN value makes it FAIL
+    else:
+        frozen = study.tell(trial, state=state, skip_if_finished=True)
+    detail = f"value {frozen.value:.6g}" if frozen.state == TrialState.COMPLETE else \
+        frozen.user_attrs.get("diverged") or next(iter(attrs.values()), "")
+    log.info("trial %d %s %s (%.2f s)", trial.number, frozen.state.name, detail, seconds)
+    return frozen

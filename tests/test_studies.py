@@ -1,0 +1,334 @@
+"""HPO studies on SQLite: parallel workers, kills and resume, fingerprints, bad input, export/best.
+
+The PI study (no training) exercises the engine; its objective is cut to a few short episodes in
+the definition files written here. One agent study checks the training objective end to end.
+"""
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import optuna
+import pandas as pd
+import pytest
+import yaml
+from optuna.trial import TrialState
+
+from envs.errors import InputError
+from hpo import lease, schema, storage, studies, workers
+from hpo.cli import main
+
+PI_SEARCH = {
+    "voltage_kp": {"low": 0.0, "high": 0.5},
+    "voltage_ki": {"low": 1.0, "high": 2000.0, "log": True},
+    "current_kp": {"low": 1e-3, "high": 0.3, "log": True},
+    "current_ki": {"low": 0.1, "high": 1000.0, "log": True},
+}
+REPO = Path(__file__).resolve().parents[1]
+
+
+def pi_study(path: Path, *, trials=6, workers=2, episodes=2, episode_steps=200, **extra) -> Path:
+    definition = {"benchmark": "grid", "method": "pi", "trials": trials, "workers": workers,
+                  "search": PI_SEARCH, "sampler": {"name": "tpe", "startup_trials": 3},
+                  "objective": {"options": {"episodes": episodes, "episode_steps": episode_steps}},
+                  "lease": {"heartbeat_s": 1, "grace_s": 5}, **extra}
+    path.write_text(yaml.safe_dump(definition))
+    return path
+
+
+def url_of(tmp_path: Path) -> str:
+    return f"sqlite:///{tmp_path / 'studies.db'}"
+
+
+def load(tmp_path: Path, name: str) -> optuna.Study:
+    # what optuna-dashboard does: a plain optuna storage on the same file
+    return optuna.load_study(study_name=name, storage=url_of(tmp_path))
+
+
+def running_trials(tmp_path: Path, name: str) -> list:
+    """The RUNNING trials of a study that another process is creating and running (none yet: [])."""
+    try:
+        study = storage.load_study(storage.open_storage(url_of(tmp_path)), name)
+    except InputError:
+        return []
+    return study.get_trials(states=(TrialState.RUNNING,))
+
+
+def start_launch(tmp_path: Path, path: Path) -> subprocess.Popen:
+    """`sec-hpo study launch` in its own process (the tests signal it and its workers)."""
+    return subprocess.Popen([sys.executable, "-m", "hpo.cli", "study", "launch", str(path), "--name", "pi",
+                             "--storage", url_of(tmp_path)], cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+
+
+def test_two_workers_share_one_sqlite_file(tmp_path, capfd):
+    path = pi_study(tmp_path / "pi.yaml", trials=8)
+    result = studies.launch(path, name="pi", storage_url=url_of(tmp_path), enqueue_paper=True)
+    output = capfd.readouterr()
+    assert "locked" not in output.out + output.err
+    study = load(tmp_path, "pi")
+    trials = study.get_trials()
+    # two workers that check the budget at the same moment may both start one more trial
+    assert 8 <= len(trials) <= 9 and all(t.state == TrialState.COMPLETE for t in trials)
+    assert len({tuple(sorted(t.params.items())) for t in trials}) == len(trials)
+    assert {t.user_attrs["worker"] for t in trials} == {0, 1}
+    assert trials[0].params == {"voltage_kp": 0.0, "voltage_ki": 182.0, "current_kp": 0.0308, "current_ki": 13.3584}
+    assert [t.user_attrs["seed"] for t in trials] == list(range(len(trials)))
+    assert result.finished == len(trials) and result.best_value == max(t.value for t in trials)
+    with sqlite3.connect(tmp_path / "studies.db") as connection:
+        assert connection.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    # the stored definition and provenance
+    assert study.user_attrs["fingerprint"] == studies.fingerprint(studies.load_definition(path))
+    assert {"versions", "git_revision"} <= set(study.user_attrs["provenance"])
+
+    # status, export and best read the same study
+    assert main(["study", "status", "pi", "--storage", url_of(tmp_path)]) == 0
+    assert f"{len(trials)}/8 finished" in capfd.readouterr().out
+    for fmt in ("csv", "parquet"):
+        out = studies.export("pi", fmt=fmt, out=tmp_path / f"t.{fmt}", storage_url=url_of(tmp_path))
+        frame = pd.read_csv(out) if fmt == "csv" else pd.read_parquet(out)
+        assert len(frame) == len(trials)
+        assert {"state", "value", "duration_s", "attr_seed", "attr_worker", "attr_objective_s",
+                "params_voltage_ki"} <= set(frame.columns)
+    best = yaml.safe_load(studies.best("pi", out=tmp_path / "best.yaml", storage_url=url_of(tmp_path)).read_text())
+    assert best["method"] == "pi" and set(best["config"]) == set(PI_SEARCH)
+
+
+def test_kill_9_a_worker_then_resume(tmp_path):
+    path = pi_study(tmp_path / "pi.yaml", trials=6, episodes=10, episode_steps=1000)
+    launcher = start_launch(tmp_path, path)
+    deadline = time.monotonic() + 60
+    victim = None
+    while victim is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+        running = [t for t in running_trials(tmp_path, "pi") if "pid" in t.user_attrs]
+        victim = running[0] if running else None
+    if victim is None:
+        launcher.kill()
+        pytest.fail(f"no trial started: {launcher.communicate()}")
+    before = {t.number: (t.params, t.value) for t in load(tmp_path, "pi").get_trials(states=(TrialState.COMPLETE,))}
+    os.kill(victim.user_attrs["pid"], signal.SIGKILL)
+    launcher.communicate(timeout=120)
+
+    studies.resume("pi", storage_url=url_of(tmp_path))
+    trials = load(tmp_path, "pi").get_trials()
+    assert not [t for t in trials if t.state in (TrialState.RUNNING, TrialState.WAITING)]
+    assert trials[victim.number].state == TrialState.FAIL
+    assert "is gone" in trials[victim.number].user_attrs["fail_reason"]
+    retries = [t for t in trials if lease.retried_from(t) == victim.number]
+    assert len(retries) == 1 and retries[0].state == TrialState.COMPLETE
+    assert retries[0].params == victim.params
+    assert retries[0].user_attrs["seed"] == victim.user_attrs["seed"]
+    for number, (params, value) in before.items():
+        assert (trials[number].params, trials[number].value) == (params, value)
+    assert 6 <= sum(t.state == TrialState.COMPLETE for t in trials) <= 7     # see the two-worker test
+
+
+def test_sigterm_fails_running_trials_and_requeues_them(tmp_path):
+    path = pi_study(tmp_path / "pi.yaml", trials=20, episodes=10, episode_steps=1000)
+    launcher = start_launch(tmp_path, path)
+    deadline = time.monotonic() + 60
+    while not running_trials(tmp_path, "pi") and time.monotonic() < deadline:
+        time.sleep(0.2)
+    launcher.send_signal(signal.SIGTERM)
+    _, err = launcher.communicate(timeout=60)
+    assert launcher.returncode == 130
+    assert "study resume pi" in err
+    trials = load(tmp_path, "pi").get_trials()
+    assert not [t for t in trials if t.state == TrialState.RUNNING]
+    failed = [t for t in trials if t.state == TrialState.FAIL]
+    assert failed and all(t.user_attrs["fail_reason"] == "interrupted by SIGTERM" for t in failed)
+    waiting = {lease.retried_from(t): t.params for t in trials if t.state == TrialState.WAITING}
+    assert waiting == {t.number: t.params for t in failed}
+
+
+def test_resume_refuses_a_changed_search_space(tmp_path, capsys):
+    path = pi_study(tmp_path / "pi.yaml", trials=2, workers=1)
+    studies.launch(path, storage_url=url_of(tmp_path))
+    edited = yaml.safe_load(path.read_text())
+    edited["search"]["voltage_ki"]["high"] = 500.0
+    edited["trials"] = 3                      # the budget may change; it is not part of the fingerprint
+    path.write_text(yaml.safe_dump(edited))
+    capsys.readouterr()
+    assert main(["study", "resume", "pi", "--storage", url_of(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "search space (voltage_ki [1, 2000] log -> [1, 500] log)" in err
+    assert len(load(tmp_path, "pi").trials) == 2
+    studies.resume("pi", storage_url=url_of(tmp_path), force=True)
+    assert load(tmp_path, "pi").user_attrs["fingerprint"] == studies.fingerprint(studies.load_definition(path))
+    assert len(load(tmp_path, "pi").trials) == 3
+
+
+@pytest.mark.parametrize("text, storage_name, message", [
+    ("benchmark: grid\nmethod: pi\nsearch: {voltage_ki: {low: 1, high: 2}\n", "s.db", "not valid YAML"),
+    ("benchmark: grid\nmethod: pi\ntrails: 5\nsearch: {voltage_ki: {low: 1, high: 2}}\n", "s.db",
+     "unknown field trails"),
+    ("benchmark: grid\nmethod: pi\nsearch: {}\n", "s.db", "empty search space"),
+    ("benchmark: grid\nmethod: ddpg\nbudget_steps: 100\nsearch: []\n", "s.db", "empty search space"),
+    ("benchmark: grid\nmethod: ddpg\nbudget_steps: 100\nsearch: [gamma]\nfixed: {gamma: 0.9}\n", "s.db",
+     "gamma is both searched and fixed"),
+    ("benchmark: grid\nmethod: sec-ddpg\nbudget_steps: 100\nsearch: [gammma]\n", "s.db",
+     "unknown hyperparameter 'gammma'"),
+    ("benchmark: grid\nmethod: pi\nsearch: {voltage_ki: {low: 1, high: 2}}\nsampler: {name: bayes}\n", "s.db",
+     "sampler.name = 'bayes' is not allowed"),
+    ("benchmark: grid\nmethod: sec-ddpg\nbudget_steps: 100\npruner: {name: median, reduction_factor: 2}\n", "s.db",
+     "pruner.reduction_factor: not an option of pruner median"),
+    ("benchmark: grid\nmethod: pi\nsearch: {voltage_ki: {low: 1, high: 2}}\n", "missing/s.db", "does not exist"),
+    ("benchmark: grid\nmethod: pi\nsearch: {voltage_ki: {low: 1, high: 2}}\n", "file.txt/s.db", "is not a directory"),
+])
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, text, storage_name, message):
+    (tmp_path / "file.txt").write_text("")
+    (tmp_path / "bad.yaml").write_text(text)
+    before = sorted(os.listdir(tmp_path))
+    argv = ["study", "launch", str(tmp_path / "bad.yaml"), "--storage", f"sqlite:///{tmp_path / storage_name}"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err, err
+    assert sorted(os.listdir(tmp_path)) == before
+
+
+def test_unwritable_directory(tmp_path):
+    locked = tmp_path / "ro"
+    locked.mkdir(mode=0o500)
+    if os.access(locked, os.W_OK):
+        pytest.skip("running as root: permissions do not stop writes")
+    with pytest.raises(InputError, match="not writable"):
+        storage.check_writable(f"sqlite:///{locked / 's.db'}")
+
+
+def test_fingerprint_ignores_budget_sampler_and_workers(tmp_path):
+    base = studies.load_definition(pi_study(tmp_path / "a.yaml"))
+    other = studies.load_definition(pi_study(tmp_path / "b.yaml", trials=50, workers=4,
+                                             sampler={"name": "random"}, pruner={"name": "none"}))
+    assert studies.fingerprint(base) == studies.fingerprint(other)
+    changed = studies.load_definition(pi_study(tmp_path / "c.yaml", episodes=3))
+    assert studies.fingerprint(changed) != studies.fingerprint(base)
+    assert studies.parse_definition(base.to_dict()) == base
+
+
+def test_locked_database_is_retried():
+    calls = []
+
+    def flaky():
+        calls.append(1)
+        if len(calls) < 3:
+            raise sqlite3.OperationalError("database is locked")
+        return "ok"
+
+    assert storage.retry_locked(flaky) == "ok" and len(calls) == 3
+    with pytest.raises(sqlite3.OperationalError, match="no such table"):
+        storage.retry_locked(lambda: (_ for _ in ()).throw(sqlite3.OperationalError("no such table")))
+
+
+def test_diverged_trials_are_pruned_or_failed_with_the_reason():
+    study = optuna.create_study(direction="maximize")
+    study.optimize(lambda trial: studies.diverged(trial, "loss is nan", "prune"), n_trials=1)
+    study.optimize(lambda trial: studies.diverged(trial, "loss is inf", "fail"), n_trials=1)
+    pruned, failed = study.trials
+    assert pruned.state == TrialState.PRUNED and pruned.user_attrs["diverged"] == "loss is nan"
+    assert failed.state == TrialState.FAIL and failed.user_attrs["diverged"] == "loss is inf"
+
+
+def broken_objective(trial):
+    trial.suggest_float("x", 0, 1)
+    raise TypeError("a bug")
+
+
+def test_code_error_halts_the_study(tmp_path):
+    url = url_of(tmp_path)
+    policy = lease.LeasePolicy(heartbeat_s=1, grace_s=5)
+    study = storage.create_study(storage.open_storage(url, create=True, **policy.storage_options()), "broken")
+    run = dict(budget=5, policy=policy, base_seed=0, signals=workers.StopSignals())
+    with pytest.raises(TypeError, match="a bug"):
+        workers.run_trials(workers.Worker(0, 0), study, broken_objective, **run)
+    trials = study.get_trials()
+    assert [t.state for t in trials] == [TrialState.FAIL, TrialState.WAITING]
+    assert trials[0].user_attrs["fail_reason"] == "code error: TypeError: a bug"
+    assert trials[1].params == trials[0].params
+    assert "TypeError: a bug" in study.user_attrs[workers.HALTED_ATTR]
+    # a halted study runs nothing until resume clears the flag
+    workers.run_trials(workers.Worker(0, 0), study, broken_objective, **run)
+    assert len(study.get_trials()) == 2
+
+
+def test_a_trial_taken_over_while_it_ran_is_dropped_not_fatal(tmp_path):
+    policy = lease.LeasePolicy(heartbeat_s=1, grace_s=5)
+    study = storage.create_study(storage.open_storage(url_of(tmp_path), create=True, **policy.storage_options()), "s")
+
+    def objective(trial):
+        x = trial.suggest_float("x", 0, 1)
+        if trial.number == 0:       # what a reaper in another process does to a trial it thinks stale
+            frozen = study.get_trials()[0]
+            assert lease.mark_failed(study, frozen, "no heartbeat")
+            lease.requeue(study, frozen, policy=policy, reason="no heartbeat")
+        return x
+
+    workers.run_trials(workers.Worker(0, 0), study, objective, budget=2, policy=policy, base_seed=0,
+                       signals=workers.StopSignals())
+    states = [t.state for t in study.get_trials()]
+    assert states[0] == TrialState.FAIL and states.count(TrialState.COMPLETE) == 2
+    assert study.get_trials()[1].params == study.get_trials()[0].params
+
+
+def raise_in_worker(worker):
+    raise ValueError(f"worker {worker.index} failed")
+
+
+def test_pool_reports_a_worker_error():
+    with pytest.raises(workers.WorkerError, match="worker-0"):
+        workers.run_pool(raise_in_worker, [0])
+
+
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage")
+def test_dead_local_pid_is_stale_at_once(tmp_path):
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    holder = lease.Holder.current(0)
+    dead = lease.Holder(0, holder.host, child.pid, holder.process_key)
+    assert holder.is_local() and holder.is_alive()
+    assert not dead.is_alive()
+    policy = lease.LeasePolicy(heartbeat_s=1, grace_s=60)
+    study = storage.create_study(storage.open_storage(url_of(tmp_path), create=True, **policy.storage_options()), "s")
+    trial = study.ask({"x": optuna.distributions.FloatDistribution(0, 1)})
+    for key, value in dead.attrs().items():
+        trial.set_user_attr(key, value)
+    trial.set_user_attr("seed", 7)
+    assert [reason for _, reason in lease.stale_trials(study, policy)] == [f"worker 0 (pid {child.pid} on {holder.host}) is gone"]
+    assert lease.reap_stale(study, policy) == [0]
+    failed, retry = study.get_trials()
+    assert (failed.state, retry.state) == (TrialState.FAIL, TrialState.WAITING)
+    assert retry.params == failed.params and retry.user_attrs["seed"] == 7 and "pid" not in retry.user_attrs
+    assert lease.reap_stale(study, policy) == []
+
+
+@pytest.mark.slow
+def test_agent_study_with_the_paper_trial(tmp_path):
+    definition = {"benchmark": "grid", "method": "sec-ddpg", "budget_steps": 300, "evaluations": 2, "trials": 2,
+                  "workers": 1, "search": ["learning_rate", "gamma", "lr_decay_end", "final_learning_rate",
+                                           "integrator_gain"],
+                  "fixed": {"actor_layers": 1, "actor_neurons": 10, "critic_layers": 1, "critic_neurons": 16,
+                            "batch_size": 16, "train_freq": 50, "episode_steps": 150, "learning_starts": 50},
+                  "objective": {"options": {"episodes": 1, "episode_steps": 100}}}
+    path = tmp_path / "sec.yaml"
+    path.write_text(yaml.safe_dump(definition))
+    studies.launch(path, storage_url=url_of(tmp_path), enqueue_paper=True)
+    trials = load(tmp_path, "sec").get_trials()
+    assert [t.state for t in trials] == [TrialState.COMPLETE] * 2
+    paper = schema.paper_config("grid", "sec-ddpg")
+    config = schema.config_from_params(trials[0].params, "sec-ddpg", definition["fixed"])
+    for name in definition["search"]:
+        assert config[name] == pytest.approx(paper[name], rel=1e-9)
+    assert sorted(trials[1].intermediate_values) == [150, 300] and trials[1].user_attrs["seeds"] == [1]
+    run_file = studies.best("sec", out=tmp_path / "best.yaml", storage_url=url_of(tmp_path))
+    spec = schema.read_run_file(run_file)
+    assert spec.steps == 300 and spec.config["critic_neurons"] == 16
+
+
+@pytest.mark.parametrize("name", ["grid_pi", "demo_grid_sec", "grid_sec", "drive_sec"])
+def test_study_definitions_under_studies_are_valid(name):
+    definition = studies.load_definition(REPO / "studies" / f"{name}.yaml")
+    assert definition.searched
+    studies.paper_params(definition)
