@@ -1,8 +1,9 @@
 """The drive benchmark's test cases (SPEC sections 3 and 5); the reference set is fixed data.
 
-All three run the paper's 10 000-step test: 20 references from a state-space-coverage design
-(DESSCA), 500 steps each, one continuous episode from zero. Every step is scored against the
-reference active during that step.
+The three test cases run the paper's 10 000-step test: 20 references from a state-space-coverage
+design (DESSCA), 500 steps each, one continuous episode from zero. Every step is scored against
+the reference active during that step. The HPO objective set ("hpo") is separate from them: seeded
+episodes with one random training-distribution reference each, so studies do not tune on the test.
 """
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from envs.load import package_data
 from envs.testcases import BlockMetric, TestCase, register
 
 TEST_SEED = 30_001           # the episodes are deterministic; the seed only keeps the interface uniform
+HPO_SEED = 30_100            # episode j of the HPO objective set uses HPO_SEED + j
 BLOCK_STEPS, STEADY_STATE_SKIP_STEPS = 500, 200
 TEST_REFERENCES = 20         # the paper's test uses the first 20 of the authors' 50 DESSCA references
 DESSCA_SEED = 30_002
@@ -102,3 +104,12 @@ def steady_state() -> TestCase:
 def reference_changes() -> TestCase:
     return _test_case("reference-changes", "the 20-reference episode with three reference-change windows",
                       windows=REFERENCE_CHANGE_WINDOWS)
+
+
+@register("drive", "hpo")
+def hpo_objective(episodes: int = 20, episode_steps: int = 1000) -> TestCase:
+    return TestCase("hpo", "drive",
+                    lambda: DriveEnv(episode_steps=episode_steps, random_references=True, observation_dtype=np.float64),
+                    [HPO_SEED + j for j in range(episodes)],
+                    description=f"{episodes} episodes x {episode_steps} steps, one random reference each "
+                                "(i*_sd ~ U(-1, 0), i*_sq ~ U(-1, 1)), from zero")

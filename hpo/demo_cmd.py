@@ -1,14 +1,25 @@
-"""`sec-hpo demo`: the main job end to end at a small budget, on SQLite, in one folder."""
+"""`sec-hpo demo`: the main job end to end at a small budget, on SQLite, in one folder.
+
+1. the PI baselines on every grid test case (the numbers the paper's PI column is compared with);
+2. a tiny SEC-DDPG HPO study (studies/demo_grid_sec.yaml: a few trials, 2 worker processes);
+3. the study's best configuration, written as a run file and trained once more from it;
+4. that agent against the PI on the grid steady-state test.
+A second `demo` into the same folder resumes the study instead of starting over.
+"""
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
+STUDY_FILE = Path(__file__).resolve().parents[1] / "studies" / "demo_grid_sec.yaml"
+STUDY_NAME = "demo_grid_sec"
+
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
         "demo", help="run the main job end to end at a small budget and print where the results are",
-        description="Evaluates the PI baselines on every grid test case and writes the results table.",
+        description=__doc__.split("\n\n")[0] + " Steps: PI baselines, a tiny HPO study with 2 workers, "
+                    "its best configuration trained again, that agent vs the PI.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--out", default="results/demo", help="folder for everything the demo writes")
     parser.set_defaults(func=run)
@@ -31,9 +42,60 @@ def pi_baseline_table(out: Path) -> Path:
     return write_table(table, out / "grid_pi_baseline")[1]
 
 
+def run_study(out: Path) -> str:
+    import optuna
+
+    from hpo import studies
+
+    database = (out / "studies.db").resolve()
+    url = f"sqlite:///{database}"
+    if database.exists() and STUDY_NAME in optuna.get_all_study_names(url):
+        status = studies.resume(STUDY_NAME, storage_url=url)
+    else:
+        status = studies.launch(STUDY_FILE, name=STUDY_NAME, storage_url=url, enqueue_paper=True)
+    print(status.text())
+    return url
+
+
+def train_best(out: Path, url: str) -> Path:
+    import pandas as pd
+
+    from envs.pi import GridCascadePI
+    from envs.testcases import get_test_case
+    from hpo import studies
+    from hpo.evaluation import evaluate_model
+    from hpo.schema import read_run_file
+    from hpo.training import read_run_record, train
+    from reports.tables import write_table
+
+    best_file = studies.best(STUDY_NAME, out=out / "best_config.yaml", storage_url=url)
+    spec = read_run_file(best_file)
+    run_dir = out / "best_agent"
+    result = train(spec.config, benchmark=spec.benchmark, method=spec.method, algo=spec.algo, seed=0,
+                   steps=spec.steps, out_dir=run_dir, resume=True)
+    case = get_test_case("grid", "steady-state")
+    rows = {f"{spec.method} (best demo trial, N = {spec.steps})": evaluate_model(result.model, read_run_record(run_dir), case),
+            "PI (authors' gains)": case.run(GridCascadePI())}
+    table = pd.DataFrame({label: r.summary() for label, r in rows.items()}).T.drop(columns="test_case")
+    print(table.to_string(float_format=lambda v: f"{v:.5f}"))
+    return write_table(table, out / "grid_steady_state_agent_vs_pi")[1]
+
+
 def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    table = pi_baseline_table(out)
-    print(f"\nresults: {out.resolve()}\n  PI baselines: {table}")
+    print("== 1/3 PI baselines on the grid test cases")
+    pi_table = pi_baseline_table(out)
+    print("\n== 2/3 tiny SEC-DDPG HPO study (2 worker processes, SQLite)")
+    url = run_study(out)
+    print("\n== 3/3 best configuration trained again, against the PI on the steady-state test")
+    comparison = train_best(out, url)
+    print(f"\nresults in {out.resolve()}:\n"
+          f"  PI baselines:          {pi_table}\n"
+          f"  study database:        {url}   (sec-hpo study status {STUDY_NAME} --storage {url};"
+          f" optuna-dashboard {url})\n"
+          f"  best configuration:    {out / 'best_config.yaml'}\n"
+          f"  trained best agent:    {out / 'best_agent'} (model.zip, curve.csv, config.json)\n"
+          f"  agent vs PI:           {comparison}\n"
+          "The budget is tiny: the agent's numbers show the machinery, not the method.")
     return 0

@@ -2,9 +2,8 @@
 # grid study's scale. The paper tuned on the grid only and reused the configuration on the
 # drive; this is the study it did not run. Cluster work: run it on PostgreSQL, e.g.
 #   sec-hpo study launch studies/drive_sec.yaml --storage postgresql://user@db/sec --workers 32
-# The drive has no separate HPO reference set yet, so the objective is the 20-reference test
-# episode itself (tuning on the test set; register a drive "hpo" case with its own DESSCA seed
-# in envs/drive_cases.py and point test_case at it before drawing conclusions).
+# The objective is the drive's HPO set (20 seeded episodes of random references, SPEC section 3's
+# training distribution), not the 20-reference test episode, so the test stays a test.
 benchmark: drive
 method: sec-ddpg
 algo: ddpg
@@ -17,7 +16,8 @@ search: all
 sampler: {name: tpe, startup_trials: 100}
 pruner: {name: median, startup_trials: 50, warmup_evaluations: 2}
 objective:
-  test_case: references
+  test_case: hpo
+  options: {episodes: 20, episode_steps: 1000}
   seeds_per_trial: 1
   on_diverged: prune
 lease: {heartbeat_s: 60, grace_s: 600, max_retries: 3}

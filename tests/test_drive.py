@@ -232,3 +232,17 @@ def test_cli_unknown_drive_test_case_is_one_line_and_exit_2(capsys):
     assert main(["evaluate", "--env", "drive", "--testcase", "nope"]) == 2
     err = capsys.readouterr().err
     assert "unknown drive test case 'nope'" in err and len(err.strip().splitlines()) == 1
+
+
+def test_drive_hpo_set_is_seeded_and_separate_from_the_test_references():
+    from envs.drive_pi import DrivePI
+    from envs.testcases import get_test_case
+
+    case = get_test_case("drive", "hpo", episodes=3, episode_steps=300)
+    first, second = case.run(DrivePI(), trace=True), case.run(DrivePI(), trace=True)
+    assert first.mean_reward == second.mean_reward
+    references = first.trace.groupby("episode")[["i_ref_d", "i_ref_q"]].agg(["min", "max"])
+    # one constant reference per episode, a different one in each episode
+    assert (references.xs("min", axis=1, level=1) == references.xs("max", axis=1, level=1)).all().all()
+    assert references.xs("min", axis=1, level=1).drop_duplicates().shape[0] == 3
+    assert first.mean_reward > -0.1   # the PI tracks the training references too
