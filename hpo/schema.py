@@ -76,7 +76,7 @@ class Field:
             if value not in self.choices:
                 raise InputError(f"{self.name} = {value!r} is not allowed; choose one of {self.range_text()}")
             return value
-        number = _number(self.name, value)
+        number = parse_number(self.name, value)
         if self.kind == "int":
             if number != math.floor(number):
                 raise InputError(f"{self.name} = {value!r} must be an integer in {self.range_text()}")
@@ -86,7 +86,8 @@ class Field:
         return number
 
 
-def _number(name: str, value: Any) -> float:
+def parse_number(name: str, value: Any) -> float:
+    """A finite number from YAML or the CLI; InputError naming `name` otherwise."""
     # YAML 1.1 reads 1e-4 (no dot) as a string; accept any numeric string, reject bools
     if isinstance(value, bool):
         raise InputError(f"{name} = {value!r} must be a number")
@@ -300,7 +301,7 @@ class RunSpec:
         check_choice("benchmark", self.benchmark, BENCHMARKS)
         check_choice("method", self.method, METHODS)
         check_choice("algo", self.algo, ALGOS)
-        steps = _number("steps", self.steps)
+        steps = parse_number("steps", self.steps)
         if steps != math.floor(steps) or steps < 1:
             raise InputError(f"steps = {self.steps!r} must be an integer >= 1")
         self.steps = int(steps)

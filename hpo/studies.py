@@ -239,7 +239,8 @@ def _parse_pi(data: dict[str, Any], benchmark: str) -> dict[str, Any]:
         for key in ("low", "high"):
             if key not in spec:
                 raise InputError(f"search.{name}: missing field {key!r}")
-        low, high = _real(f"search.{name}.low", spec["low"]), _real(f"search.{name}.high", spec["high"])
+        low = schema.parse_number(f"search.{name}.low", spec["low"])
+        high = schema.parse_number(f"search.{name}.high", spec["high"])
         log_scale = _flag(f"search.{name}.log", spec.get("log", False))
         if not low < high or (log_scale and low <= 0):
             raise InputError(f"search.{name}: need low < high{' and low > 0 (log scale)' if log_scale else ''}, "
@@ -252,7 +253,7 @@ def _parse_pi(data: dict[str, Any], benchmark: str) -> dict[str, Any]:
             raise InputError(f"fixed: unknown PI setting {name!r}; known: {', '.join(gain_fields)}")
         if name in ranges:
             raise InputError(f"search: {name} is both searched and fixed")
-        fixed[name] = _real(f"fixed.{name}", value)
+        fixed[name] = schema.parse_number(f"fixed.{name}", value)
     return {"search": ranges, "fixed": fixed}
 
 
@@ -333,19 +334,6 @@ def _count(name: str, value: Any, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
         raise InputError(f"{name} = {value!r} must be an integer >= {minimum}")
     return int(value)
-
-
-def _real(name: str, value: Any) -> float:
-    # YAML 1.1 reads 1e-4 (no dot) as a string
-    if isinstance(value, bool):
-        raise InputError(f"{name} = {value!r} must be a number")
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"{name} = {value!r} must be a number") from None
-    if not math.isfinite(number):
-        raise InputError(f"{name} = {value!r} must be finite")
-    return number
 
 
 def _flag(name: str, value: Any) -> bool:

@@ -105,7 +105,17 @@ def test_kill_9_a_worker_then_resume(tmp_path):
     while victim is None and time.monotonic() < deadline:
         time.sleep(0.1)
         running = [t for t in running_trials(tmp_path, "pi") if "pid" in t.user_attrs]
-        victim = running[0] if running else None
+        if not running:
+            continue
+        # freeze the worker, then make sure its trial is still the one running: a trial that
+        # finished between the poll and the signal would not be a killed trial
+        pid = running[0].user_attrs["pid"]
+        os.kill(pid, signal.SIGSTOP)
+        still = [t for t in running_trials(tmp_path, "pi") if t.number == running[0].number]
+        if still:
+            victim = still[0]
+        else:
+            os.kill(pid, signal.SIGCONT)
     if victim is None:
         launcher.kill()
         pytest.fail(f"no trial started: {launcher.communicate()}")
