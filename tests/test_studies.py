@@ -104,7 +104,8 @@ def test_kill_9_a_worker_then_resume(tmp_path):
     victim = None
     while victim is None and time.monotonic() < deadline:
         time.sleep(0.1)
-        running = [t for t in running_trials(tmp_path, "pi") if "pid" in t.user_attrs]
+        # a trial whose objective has drawn its parameters (one killed before that has none to keep)
+        running = [t for t in running_trials(tmp_path, "pi") if "pid" in t.user_attrs and t.params]
         if not running:
             continue
         # freeze the worker, then make sure its trial is still the one running: a trial that
