@@ -3,7 +3,6 @@ the solvers' trajectories differ on the 10 000-step PI test (the measurement beh
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 
@@ -13,17 +12,13 @@ from envs.drive_pi import DrivePI
 from envs.factory import wrap_for_agent
 from envs.wrappers import SecConfig
 
+from bench._timing import env_steps_per_s
+
 
 def wrapped_env_steps_per_s(steps: int, solver: str) -> float:
     env = wrap_for_agent(DriveEnv(episode_steps=1000, reward_gamma=0.946, solver=solver),
                          past_measurements=5, sec=SecConfig(total_steps=steps))
-    env.reset(seed=0)
-    actions = np.random.default_rng(0).uniform(-0.3, 0.3, size=(steps, 4)).astype(np.float32)
-    start = time.perf_counter()
-    for k in range(steps):
-        if env.step(actions[k])[3]:
-            env.reset()
-    return steps / (time.perf_counter() - start)
+    return env_steps_per_s(env, steps)
 
 
 def pi_test_currents(solver: str) -> np.ndarray:

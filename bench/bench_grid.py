@@ -10,17 +10,13 @@ from envs.factory import make_agent_env
 from envs.grid import GridPlant
 from envs.wrappers import SecConfig
 
+from bench._timing import env_steps_per_s
+
 
 def wrapped_env_steps_per_s(steps: int) -> float:
     env = make_agent_env("grid", episode_steps=1000, past_measurements=5,
                          sec=SecConfig(total_steps=steps), reward_gamma=0.946)
-    env.reset(seed=0)
-    actions = np.random.default_rng(0).uniform(-0.3, 0.3, size=(steps, 6)).astype(np.float32)
-    start = time.perf_counter()
-    for k in range(steps):
-        if env.step(actions[k])[3]:
-            env.reset()
-    return steps / (time.perf_counter() - start)
+    return env_steps_per_s(env, steps)
 
 
 def batched_plant_env_steps_per_s(steps: int, n_envs: int) -> float:

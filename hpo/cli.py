@@ -18,8 +18,8 @@ COMMANDS = ("hpo.train_cmd", "hpo.evaluate_cmd", "hpo.study_cmd", "hpo.demo_cmd"
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sec-hpo",
-        description="Steady-state error compensation (SEC) for RL control: benchmarks, HPO studies, "
-                    "seed sweeps and the paper's figures. Run `sec-hpo COMMAND --help` for details.")
+        description="Steady-state error compensation (SEC) for RL control: the grid and drive benchmarks, "
+                    "agent training and evaluation, Optuna HPO studies. Run `sec-hpo COMMAND --help` for details.")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module in COMMANDS:
         importlib.import_module(module).register(subparsers)
