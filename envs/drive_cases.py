@@ -7,6 +7,11 @@ episodes with one random training-distribution reference each, so studies do not
 """
 from __future__ import annotations
 
+import contextlib
+import logging
+from pathlib import Path
+from typing import Iterator
+
 import numpy as np
 import pandas as pd
 
@@ -56,20 +61,44 @@ def draw_references(n: int = TEST_REFERENCES, seed: int = DESSCA_SEED) -> np.nda
     """
     if n < 1:
         raise InputError(f"number of references must be >= 1, got {n}")
-    from dessca import DesscaModel  # optional heavy import (kalepy, pyswarms)
-
     saved = np.random.get_state()
     np.random.seed(seed)
     try:
-        model = DesscaModel(box_constraints=[[-1.0, 0.0], [-1.0, 1.0]], reference_pdf=feasible_reference_density)
-        references = []
-        for _ in range(n):
-            sample = model.sample_optimally()
-            model.update_coverage_pdf(np.reshape(sample, (-1, 1)))
-            references.append(sample)
+        with pyswarms_logging_contained():
+            from dessca import DesscaModel  # optional heavy import (kalepy, pyswarms)
+
+            model = DesscaModel(box_constraints=[[-1.0, 0.0], [-1.0, 1.0]], reference_pdf=feasible_reference_density)
+            references = []
+            for _ in range(n):
+                sample = model.sample_optimally()
+                model.update_coverage_pdf(np.reshape(sample, (-1, 1)))
+                references.append(sample)
     finally:
         np.random.set_state(saved)
     return check_references(np.array(references))
+
+
+@contextlib.contextmanager
+def pyswarms_logging_contained() -> Iterator[None]:
+    """Undo what DESSCA's optimiser (pyswarms) does to logging on import and on every optimiser:
+    it replaces the root logger's handlers with INFO to stderr and to ./report.log."""
+    root = logging.getLogger()
+    handlers, level = root.handlers[:], root.level
+    report = Path.cwd() / "report.log"
+    report_existed = report.exists()
+    try:
+        yield
+    finally:
+        for handler in root.handlers[:]:
+            if handler not in handlers:
+                root.removeHandler(handler)
+                handler.close()
+        for handler in handlers:
+            if handler not in root.handlers:
+                root.addHandler(handler)
+        root.setLevel(level)
+        if not report_existed:
+            report.unlink(missing_ok=True)
 
 
 def reference_test_env(references: np.ndarray) -> DriveEnv:

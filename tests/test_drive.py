@@ -147,6 +147,17 @@ def test_dessca_reference_sets_are_reproducible():
     np.testing.assert_array_equal(np.random.get_state()[1], state)       # numpy's global stream untouched
 
 
+def test_drawing_references_leaves_logging_and_the_working_directory_alone(tmp_path, monkeypatch):
+    import logging
+
+    monkeypatch.chdir(tmp_path)
+    root = logging.getLogger()
+    handlers, level = root.handlers[:], root.level
+    draw_references(2, seed=3)
+    assert root.handlers == handlers and root.level == level
+    assert list(tmp_path.iterdir()) == []                                 # pyswarms' ./report.log is gone
+
+
 def test_pi_gains_are_the_symmetrical_optimum():
     pi = DrivePI()
     np.testing.assert_allclose(pi.kp, [0.925, 3.0])                      # L / (4 ts) [V/A]
