@@ -21,6 +21,7 @@ from gym_electric_motor.physical_systems import (ConstantSpeedLoad, ContB6Bridge
 from gym_electric_motor.random_component import RandomComponent
 
 from envs.errors import InputError
+from envs.frames import clip_unit
 from envs.wrappers import check_action
 
 Solver = Literal["dopri5", "euler"]
@@ -233,7 +234,7 @@ class DriveEnv(gym.Env):
         return obs, {"i_dq": i_dq * self.params.i_lim, "i_ref_dq": reference * self.params.i_lim}
 
     def step(self, action: np.ndarray):
-        action = np.clip(check_action(action, self.action_space, "DriveEnv"), -1.0, 1.0)
+        action = clip_unit(check_action(action, self.action_space, "DriveEnv"))
         (state, next_reference), reward_task, _, _, _ = self.gem_env.step(action)
         i_lim = self.params.i_lim
         i_dq = state[self._i_idx]

@@ -15,6 +15,7 @@ import numpy as np
 from envs.errors import InputError
 from envs.frames import clip_unit, park_matrices
 from envs.load import LoadProcess, LoadSource, check_resistances
+from envs.wrappers import check_action
 
 
 @dataclass(frozen=True)
@@ -178,11 +179,7 @@ class GridEnv(gym.Env):
         return self._park @ clip_unit(self._inverse_park @ u_dq0)
 
     def step(self, action: np.ndarray):
-        action = np.asarray(action, dtype=float)
-        if action.shape != (3,):
-            raise InputError(f"GridEnv action must have shape (3,), got {action.shape}")
-        if not np.isfinite(action).all():
-            raise InputError(f"GridEnv action must be finite, got {action}")
+        action = check_action(action, self.action_space, "GridEnv")
         m_abc = clip_unit(self._inverse_park @ clip_unit(action))
         applied, self.pending_m_abc = self.pending_m_abc, m_abc
         r_load = self.load.next_ohm()
