@@ -18,7 +18,7 @@ def register(subparsers) -> None:
                              "the benchmark, and --env and --controller are not used")
     parser.add_argument("--testcase", default="steady-state",
                         help="grid: steady-state, load-steps, validation, hpo; drive: steady-state, "
-                             "references, reference-changes")
+                             "references, reference-changes, hpo")
     parser.add_argument("--load-profile", metavar="FILE.csv",
                         help="grid only: run a user load profile (columns step,r_load_ohm) instead of --testcase")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
@@ -35,9 +35,14 @@ def make_baseline(benchmark: str, name: str):
 
 
 def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     from envs.errors import InputError
     from envs.testcases import get_test_case
 
+    # checked before the run, so a bad --trace path does not throw the finished run away
+    if args.trace and not Path(args.trace).resolve().parent.is_dir():
+        raise InputError(f"--trace {args.trace}: directory {Path(args.trace).resolve().parent} does not exist")
     if args.agent:
         from hpo.evaluation import load_agent
         agent = load_agent(args.agent)

@@ -38,6 +38,7 @@ def test_user_load_profile_runs_like_validation(tmp_path, capsys):
     (["--testcase", "nope"], "unknown grid test case 'nope'"),
     (["--load-profile", "/does/not/exist.csv"], "no such file"),
     (["--load-profile", "BAD"], "finite value > 0"),
+    (["--trace", "/does/not/exist/trace.csv"], "does not exist"),
 ])
 def test_bad_input_gives_one_line_and_exit_2(tmp_path, args, message):
     if args[-1] == "BAD":
