@@ -28,15 +28,15 @@ RUN_FILES = {"sec-ddpg": STUDIES / "small_grid_sec.yaml", "ddpg": STUDIES / "sma
 def train_and_score(method: str, seed: int, steps: int | None, out: Path) -> dict:
     from hpo.evaluation import evaluate_model
     from hpo.schema import read_run_file
-    from hpo.training import read_run_record, train
+    from hpo.runs import run_id
+    from hpo.training import train
 
     spec = read_run_file(RUN_FILES[method], steps=steps)
-    run_dir = out / f"N{spec.steps}" / f"{method}-seed{seed}"
+    run_dir = out / f"N{spec.steps}" / run_id(spec, seed)
     start = time.perf_counter()
-    result = train(spec.config, benchmark=spec.benchmark, method=spec.method, algo=spec.algo, seed=seed,
-                   steps=spec.steps, out_dir=run_dir, progress=False, resume=True)
+    result = train(spec, seed=seed, out_dir=run_dir, progress=False, resume=True)
     train_s = time.perf_counter() - start
-    score = evaluate_model(result.model, read_run_record(run_dir), "steady-state")
+    score = evaluate_model(result.model, spec, "steady-state")
     return {"method": method, "seed": seed, "steps": spec.steps, "steady_state": score.mean_reward,
             "steady_state_noise_free": score.mean_reward_noise_free, "train_s": round(train_s, 1),
             "run_dir": str(run_dir)}

@@ -9,6 +9,7 @@ settings (policy delay, target smoothing, entropy coefficient) are SB3's default
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from functools import partial
 from typing import Any
@@ -100,14 +101,15 @@ POLICY_CLASSES = {"ddpg": PaperTD3Policy, "td3": PaperTD3Policy, "sac": PaperSAC
 
 
 def sec_config(config: dict[str, Any], method: str, total_steps: int) -> SecConfig | None:
-    """The SEC wrapper's parameters (None for plain DDPG). total_steps = 0: penalties off."""
+    """The SEC wrapper's parameters (None for plain DDPG). total_steps = 0: penalties off.
+
+    SecConfig's fields are named as the schema's, so they are read from the validated config by
+    name: the schema is the one home of their defaults.
+    """
     if method != "sec-ddpg":
         return None
-    return SecConfig(integrator_gain=config["integrator_gain"], anti_windup_gain=config["anti_windup_gain"],
-                     penalty_p=config["penalty_p"], penalty_i=config["penalty_i"],
-                     penalty_p_decay_start=config["penalty_p_decay_start"],
-                     penalty_i_decay_start=config["penalty_i_decay_start"],
-                     gamma=config["gamma"], total_steps=total_steps)
+    names = [f.name for f in dataclasses.fields(SecConfig) if f.name != "total_steps"]
+    return SecConfig(**{name: config[name] for name in names}, total_steps=total_steps)
 
 
 def make_training_env(benchmark: str, config: dict[str, Any], method: str, total_steps: int) -> gym.Env:

@@ -65,16 +65,15 @@ def train_best(out: Path, url: str) -> Path:
     from hpo import studies
     from hpo.evaluation import evaluate_model
     from hpo.schema import read_run_file
-    from hpo.training import read_run_record, train
+    from hpo.training import train
     from reports.tables import write_table
 
     best_file = studies.best(STUDY_NAME, out=out / "best_config.yaml", storage_url=url)
     spec = read_run_file(best_file)
     run_dir = out / "best_agent"
-    result = train(spec.config, benchmark=spec.benchmark, method=spec.method, algo=spec.algo, seed=0,
-                   steps=spec.steps, out_dir=run_dir, resume=True)
+    result = train(spec, seed=0, out_dir=run_dir, resume=True)
     case = get_test_case("grid", "steady-state")
-    rows = {f"{spec.method} (best demo trial, N = {spec.steps})": evaluate_model(result.model, read_run_record(run_dir), case),
+    rows = {f"{spec.method} (best demo trial, N = {spec.steps})": evaluate_model(result.model, spec, case),
             "PI (authors' gains)": case.run(GridCascadePI())}
     table = pd.DataFrame({label: r.summary() for label, r in rows.items()}).T.drop(columns="test_case")
     print(table.to_string(float_format=lambda v: f"{v:.5f}"))

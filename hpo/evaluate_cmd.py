@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
         from hpo.evaluation import load_agent
         agent = load_agent(args.agent)
         benchmark, controller = agent.benchmark, agent.controller()
-        label = f"{benchmark} {agent.record['method']} agent {args.agent}"
+        label = f"{benchmark} {agent.record.method} agent {args.agent}"
     else:
         benchmark, controller = args.env, make_baseline(args.env, args.controller)
         label = f"{args.env} {args.controller}"

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -18,20 +17,21 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from envs.factory import wrap_for_agent
 from envs.testcases import TestCase, TestResult, get_test_case
 from hpo import agents
-from hpo.training import read_run_record
+from hpo.runs import RunRecord, read_run_record
+from hpo.schema import RunSpec
 
 
 class AgentController:
     """obs -> deterministic action of `model`; `wrap_env` builds the agent's env stack."""
 
-    def __init__(self, model: OffPolicyAlgorithm, config: dict[str, Any], method: str):
+    def __init__(self, model: OffPolicyAlgorithm, spec: RunSpec):
         self.policy = model.policy
-        self.config, self.method = config, method
+        self.spec = spec
 
     def wrap_env(self, env: gym.Env) -> gym.Env:
         # total_steps = 0: the SEC penalties are a training device and are off in evaluation
-        return wrap_for_agent(env, past_measurements=self.config["past_measurements"],
-                              sec=agents.sec_config(self.config, self.method, total_steps=0))
+        return wrap_for_agent(env, past_measurements=self.spec.config["past_measurements"],
+                              sec=agents.sec_config(self.spec.config, self.spec.method, total_steps=0))
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         # what model.predict(obs, deterministic=True) computes, without its per-call checks (3x faster)
@@ -45,15 +45,15 @@ class Agent:
     """A trained agent loaded from its run directory."""
 
     model: OffPolicyAlgorithm
-    record: dict[str, Any]      # config.json: benchmark, method, algo, seed, steps, config, ...
+    record: RunRecord
     run_dir: Path
 
     @property
     def benchmark(self) -> str:
-        return self.record["benchmark"]
+        return self.record.benchmark
 
     def controller(self) -> AgentController:
-        return AgentController(self.model, self.record["config"], self.record["method"])
+        return AgentController(self.model, self.record.spec)
 
 
 def load_agent(run_dir: str | Path, device: str = "cpu") -> Agent:
@@ -62,19 +62,17 @@ def load_agent(run_dir: str | Path, device: str = "cpu") -> Agent:
     model_path = run_dir / "model.zip"
     if not model_path.is_file():
         raise FileNotFoundError(2, "no such file (the run has not finished; resume it first)", str(model_path))
-    return Agent(agents.load_model(model_path, record["algo"], device=device), record, run_dir)
+    return Agent(agents.load_model(model_path, record.algo, device=device), record, run_dir)
 
 
-def evaluate_model(model: OffPolicyAlgorithm, run_config: dict[str, Any], test_case: TestCase | str,
+def evaluate_model(model: OffPolicyAlgorithm, record_or_spec: RunRecord | RunSpec, test_case: TestCase | str,
                    trace: bool = False) -> TestResult:
-    """Score `model` on a test case (a TestCase or its name for the run's benchmark).
-
-    `run_config` is the run record (config.json, or the same keys: benchmark, method, config).
-    """
+    """Score `model`, trained as `record_or_spec` says, on a test case (a TestCase or its name for
+    the run's benchmark)."""
+    spec = record_or_spec.spec if isinstance(record_or_spec, RunRecord) else record_or_spec
     if isinstance(test_case, str):
-        test_case = get_test_case(run_config["benchmark"], test_case)
-    controller = AgentController(model, run_config["config"], run_config["method"])
-    return test_case.run(controller, trace=trace)
+        test_case = get_test_case(spec.benchmark, test_case)
+    return test_case.run(AgentController(model, spec), trace=trace)
 
 
 def evaluate_agent(run_dir: str | Path, test_case: TestCase | str, trace: bool = False) -> TestResult:

@@ -384,7 +384,7 @@ def describe_changes(before: dict[str, Any], after: dict[str, Any]) -> str:
 
 
 def provenance() -> dict[str, Any]:
-    from hpo.training import git_revision, package_versions
+    from hpo.runs import git_revision, package_versions
     return {"versions": package_versions(), "git_revision": git_revision()}
 
 
@@ -462,16 +462,16 @@ class AgentObjective:
 
         d = definition = self.definition
         config = schema.suggest(trial, d.method, searched=d.searched, fixed=d.fixed, algo=d.algo)
+        spec = schema.RunSpec(d.benchmark, d.method, d.algo, d.budget_steps, config)
         seeds = trial_seeds(trial.user_attrs["seed"], definition.objective.seeds_per_trial)
         trial.set_user_attr("seeds", seeds)
         values, noise_free = [], []
         for k, seed in enumerate(seeds):
-            report = functools.partial(self._report, trial, config, offset=k * d.budget_steps)
+            report = functools.partial(self._report, trial, spec, offset=k * d.budget_steps)
             try:
-                result = training.train(config, benchmark=d.benchmark, method=d.method, algo=d.algo, seed=seed,
-                                        steps=d.budget_steps, out_dir=None, progress=False,
-                                        eval_callback=report, eval_every=d.eval_every)
-                score = self._score(result.model, config)
+                result = training.train(spec, seed=seed, progress=False, eval_callback=report,
+                                        eval_every=d.eval_every)
+                score = self._score(result.model, spec)
             except FloatingPointError as exc:
                 return diverged(trial, f"seed {seed}: {exc}", d.objective.on_diverged)
             trial.report(score.mean_reward, k * d.budget_steps + d.budget_steps)
@@ -481,17 +481,16 @@ class AgentObjective:
         trial.set_user_attr("mean_reward_noise_free", aggregate(noise_free, d.objective.aggregate))
         return aggregate(values, d.objective.aggregate)
 
-    def _score(self, model, config: dict[str, Any]):
+    def _score(self, model, spec: schema.RunSpec):
         from hpo.evaluation import evaluate_model
 
-        d = self.definition
-        result = evaluate_model(model, {"benchmark": d.benchmark, "method": d.method, "config": config}, self.test_case)
+        result = evaluate_model(model, spec, self.test_case)
         if not math.isfinite(result.mean_reward):
             raise FloatingPointError(f"non-finite mean reward {result.mean_reward}")
         return result
 
-    def _report(self, trial: optuna.Trial, config: dict[str, Any], model, step: int, *, offset: int) -> None:
-        value = self._score(model, config).mean_reward
+    def _report(self, trial: optuna.Trial, spec: schema.RunSpec, model, step: int, *, offset: int) -> None:
+        value = self._score(model, spec).mean_reward
         trial.report(value, offset + step)
         if trial.should_prune():
             raise optuna.TrialPruned(f"value {value:.5g} at step {step}")

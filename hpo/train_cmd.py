@@ -54,6 +54,7 @@ def parse_overrides(pairs: list[str]) -> dict[str, str]:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from hpo.runs import run_id
     from hpo.schema import RunSpec, read_run_file
     from hpo.training import train
 
@@ -67,9 +68,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--checkpoint-every = {args.checkpoint_every} must be >= 1")
     if args.threads < 1:
         raise InputError(f"--threads = {args.threads} must be >= 1")
-    out = Path(args.out or f"runs/{spec.benchmark}-{spec.method}-{spec.algo}-seed{args.seed}")
-    result = train(spec.config, benchmark=spec.benchmark, method=spec.method, algo=spec.algo, seed=args.seed,
-                   steps=spec.steps, out_dir=out, progress=not args.no_progress, resume=args.resume,
+    out = Path(args.out or Path("runs") / run_id(spec, args.seed))
+    result = train(spec, seed=args.seed, out_dir=out, progress=not args.no_progress, resume=args.resume,
                    checkpoint_every=args.checkpoint_every, torch_threads=args.threads, device=args.device)
     last = result.curve["reward_task"].iloc[-1] if len(result.curve) else float("nan")
     print(f"trained {spec.benchmark} {spec.method} ({spec.algo}) seed {args.seed} for {spec.steps} steps "

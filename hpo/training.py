@@ -1,35 +1,21 @@
 """Seeded training of one agent: learning curve, checkpoints, resume (`train`).
 
-A run directory holds
-    config.json      the run record: benchmark, method, algo, seed, steps, resolved config,
-                     package versions, git revision (written once, at the start)
-    status.json      steps done, finished, wall time, env steps/s (rewritten at each checkpoint)
-    curve.csv/.parquet  one row per finished training episode (see `LearningCurve`)
-    model.zip        the trained agent (at the end)
-    checkpoint/      model + replay buffer + RNG, noise, env and curve state, every
-                     `checkpoint_every` steps; `resume=True` continues from it exactly and it is
-                     deleted when the run finishes
+With an output directory, `train` writes the run directory of hpo.runs (record, status, curve,
+model, checkpoints); `resume=True` continues from its checkpoint exactly.
 
 Everything random is seeded from `seed` (network init, env resets, exploration noise, replay
 sampling), so the same seed on the same machine gives the same learning curve.
 """
 from __future__ import annotations
 
-import json
 import math
-import pickle
 import random
-import shutil
 import sys
 import time
-import warnings
 from dataclasses import dataclass
-from datetime import datetime, timezone
-from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable
 
-import cloudpickle
 import gymnasium as gym
 import numpy as np
 import pandas as pd
@@ -39,11 +25,10 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from envs.errors import InputError
 from envs.wrappers import SecWrapper
-from hpo import agents, schema
+from hpo import agents
+from hpo.runs import RunDirectory, RunRecord, check_seed, run_id
+from hpo.schema import RunSpec
 
-RECORD_KEYS = ("benchmark", "method", "algo", "seed", "steps", "config")
-VERSIONED_PACKAGES = ("torch", "stable-baselines3", "gymnasium", "numpy", "optuna", "pandas",
-                      "gym-electric-motor")
 CURVE_COLUMNS = ("episode", "step", "length", "reward", "reward_task", "reward_noise_free",
                  "penalty_p", "penalty_i")
 
@@ -183,148 +168,6 @@ class ProgressBar(BaseCallback):
         self.bar.close()
 
 
-# --- run records ---------------------------------------------------------------------------------
-
-def package_versions() -> dict[str, str]:
-    versions = {"python": sys.version.split()[0]}
-    for name in VERSIONED_PACKAGES:
-        try:
-            versions[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            versions[name] = "not installed"
-    return versions
-
-
-def git_revision(repo: Path = Path(__file__).resolve().parents[1]) -> str:
-    """HEAD's commit, read from .git directly (no git binary needed); 'unknown' outside a repo."""
-    git = repo / ".git"
-    try:
-        head = (git / "HEAD").read_text().strip()
-        if not head.startswith("ref: "):
-            return head
-        ref = head[5:]
-        if (git / ref).is_file():
-            return (git / ref).read_text().strip()
-        for line in (git / "packed-refs").read_text().splitlines():
-            if line.endswith(" " + ref):
-                return line.split()[0]
-    except OSError:
-        pass
-    return "unknown"
-
-
-def _write_json(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    tmp.replace(path)
-
-
-def read_run_record(run_dir: str | Path) -> dict[str, Any]:
-    path = Path(run_dir) / "config.json"
-    if not path.is_file():
-        raise FileNotFoundError(2, "no such file (not a training run directory)", str(path))
-    return json.loads(path.read_text())
-
-
-class RunDirectory:
-    """The files of one run (module docstring): record, status, curve, model, checkpoint."""
-
-    def __init__(self, path: str | Path):
-        self.path = Path(path)
-
-    def exists(self) -> bool:
-        return (self.path / "config.json").is_file()
-
-    def create(self, record: dict[str, Any], **extra: Any) -> None:
-        self.path.mkdir(parents=True, exist_ok=True)
-        _write_json(self.path / "config.json", {
-            **record, "versions": package_versions(), "git_revision": git_revision(), **extra,
-            "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds")})
-
-    def check_same_run(self, record: dict[str, Any]) -> None:
-        stored = read_run_record(self.path)
-        for key in RECORD_KEYS:
-            if stored[key] != record[key]:
-                what = "config" if key == "config" else f"{key}={stored[key]!r}"
-                raise InputError(f"--resume: {self.path} was started with a different {what}; "
-                                 f"resume with the same settings or choose another --out")
-
-    def finished(self) -> bool:
-        status = self.path / "status.json"
-        return status.is_file() and json.loads(status.read_text())["finished"]
-
-    def write_progress(self, curve: pd.DataFrame, status: dict[str, Any]) -> None:
-        curve.to_csv(self.path / "curve.csv", index=False)
-        curve.to_parquet(self.path / "curve.parquet", index=False)
-        _write_json(self.path / "status.json", status)
-
-    def finish(self, model: OffPolicyAlgorithm, curve: pd.DataFrame, status: dict[str, Any]) -> None:
-        model.save(self.path / "model.zip")
-        self.write_progress(curve, status)
-        for name in ("checkpoint", "checkpoint.old", "checkpoint.tmp"):
-            shutil.rmtree(self.path / name, ignore_errors=True)
-
-    def load_finished(self, algo: str, device: str) -> TrainResult:
-        model = agents.load_model(self.path / "model.zip", algo, device=device)
-        return TrainResult(model, pd.read_csv(self.path / "curve.csv"), self.path, 0.0)
-
-    def checkpoint_dir(self) -> Path | None:
-        # "checkpoint.old" is the only one left if a run died between the renames in save_checkpoint
-        for name in ("checkpoint", "checkpoint.old"):
-            if (self.path / name / "state.pkl").is_file():
-                return self.path / name
-        return None
-
-    def save_checkpoint(self, model: OffPolicyAlgorithm, curve: LearningCurve, wall_s: float) -> None:
-        """Model, replay buffer and the rest of the state, written aside and then swapped in."""
-        tmp, final, old = (self.path / name for name in ("checkpoint.tmp", "checkpoint", "checkpoint.old"))
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir()
-        model.save(tmp / "model.zip")
-        model.save_replay_buffer(tmp / "replay_buffer.pkl")
-        try:
-            env = cloudpickle.dumps(model.get_env().envs[0])
-        except Exception as exc:  # a plant that cannot be pickled resumes with a fresh episode
-            warnings.warn(f"checkpoint without the env state ({exc.__class__.__name__}: {exc})")
-            env = None
-        noise = model.action_noise
-        state = {
-            "rng": {"numpy": np.random.get_state(), "torch": torch.get_rng_state(), "python": random.getstate()},
-            "noise": None if noise is None else noise.noise_prev.copy(),
-            "curve": curve.state(),
-            "env": env,
-            "wall_s": wall_s,
-        }
-        with open(tmp / "state.pkl", "wb") as f:
-            pickle.dump(state, f)
-        if final.exists():
-            final.rename(old)
-        tmp.rename(final)
-        shutil.rmtree(old, ignore_errors=True)
-
-    def load_checkpoint(self, record: dict[str, Any], device: str) -> tuple[OffPolicyAlgorithm, dict[str, Any]] | None:
-        """(model with its env and replay buffer, saved state), or None without a checkpoint.
-
-        The caller restores the RNG, noise and curve state from the saved state."""
-        ckpt = self.checkpoint_dir()
-        if ckpt is None:
-            return None
-        with open(ckpt / "state.pkl", "rb") as f:
-            state = pickle.load(f)
-        if state["env"] is not None:
-            env = pickle.loads(state["env"])
-        else:
-            env = DivergenceGuard(agents.make_training_env(record["benchmark"], record["config"],
-                                                           record["method"], record["steps"]))
-        model = agents.ALGO_CLASSES[record["algo"]].load(ckpt / "model.zip", env=env, device=device,
-                                                         force_reset=state["env"] is None)
-        model.load_replay_buffer(ckpt / "replay_buffer.pkl")
-        if state["env"] is None:
-            # load() re-seeded the env with the run's seed: draw episodes not seen yet instead
-            model.get_env().seed(record["seed"] + model.num_timesteps)
-        return model, state
-
-
 class _RestoreNoise(BaseCallback):
     """SB3 resets the action noise when learn() starts; a resumed run puts its state back."""
 
@@ -349,28 +192,28 @@ def find_sec_wrapper(env: gym.Env) -> SecWrapper | None:
 
 # --- training ----------------------------------------------------------------------------------
 
-def train(config: dict[str, Any], *, benchmark: str, method: str, algo: str = "ddpg", seed: int, steps: int,
-          out_dir: str | Path | None, progress: bool = True,
+def training_env(spec: RunSpec) -> gym.Env:
+    """The run's training env under the divergence guard."""
+    return DivergenceGuard(agents.make_training_env(spec.benchmark, spec.config, spec.method, spec.steps))
+
+
+def train(spec: RunSpec, *, seed: int, out_dir: str | Path | None = None, progress: bool = True,
           eval_callback: Callable[[OffPolicyAlgorithm, int], None] | None = None, eval_every: int | None = None,
           resume: bool = False, checkpoint_every: int | None = None, torch_threads: int = 1,
           device: str = "cpu") -> TrainResult:
-    """Train one agent for `steps` env steps.
+    """Train one agent as `spec` says (validated: hpo.schema.RunSpec) for `spec.steps` env steps.
 
     `eval_callback(model, step)` runs every `eval_every` steps (between updates); it may raise
-    (e.g. optuna.TrialPruned), which propagates. With `out_dir`, the run directory described in
-    the module docstring is written; `checkpoint_every` defaults to steps // 20 (at least 10 000).
+    (e.g. optuna.TrialPruned), which propagates. With `out_dir`, the run directory of hpo.runs
+    is written; `checkpoint_every` defaults to steps // 20 (at least 10 000).
     `resume=True` continues the run in `out_dir` from its checkpoint (or returns it if finished,
     or starts it if it has none). Raises TrainingDiverged on a non-finite loss, action or reward.
     """
-    spec = schema.RunSpec(benchmark=benchmark, method=method, algo=algo, steps=steps, config=config)
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise InputError(f"seed = {seed!r} must be an integer >= 0")
+    seed = check_seed(seed)
     if eval_callback is not None and (eval_every is None or eval_every < 1):
         raise InputError(f"eval_every = {eval_every!r} must be an integer >= 1 when eval_callback is given")
     if out_dir is None and resume:
         raise InputError("resume needs an out_dir")
-    record = {"benchmark": spec.benchmark, "method": spec.method, "algo": spec.algo, "seed": int(seed),
-              "steps": spec.steps, "config": spec.config}
     torch.set_num_threads(torch_threads)
 
     run = RunDirectory(out_dir) if out_dir is not None else None
@@ -379,16 +222,16 @@ def train(config: dict[str, Any], *, benchmark: str, method: str, algo: str = "d
         if not resume:
             raise InputError(f"{run.path} already holds a training run; pass --resume to continue it "
                              f"or choose another --out")
-        run.check_same_run(record)
+        run.check_same_run(spec, seed)
         if run.finished():
-            return run.load_finished(spec.algo, device)
-        restored = run.load_checkpoint(record, device)
+            return TrainResult(agents.load_model(run.model_path, spec.algo, device=device), run.read_curve(),
+                               run.path, 0.0)
+        restored = run.load_checkpoint(spec.algo, seed, device, fresh_env=lambda: training_env(spec))
     elif run is not None:
-        run.create(record, torch_threads=torch_threads, device=device)
+        run.create(RunRecord.new(spec, seed=seed, torch_threads=torch_threads, device=device))
     if restored is None:
-        env = DivergenceGuard(agents.make_training_env(spec.benchmark, spec.config, spec.method, spec.steps))
-        model = agents.build_model(spec.config, env, algo=spec.algo, seed=int(seed), total_steps=spec.steps,
-                                   device=device)
+        model = agents.build_model(spec.config, training_env(spec), algo=spec.algo, seed=seed,
+                                   total_steps=spec.steps, device=device)
         state = None
     else:
         model, state = restored
@@ -416,21 +259,21 @@ def train(config: dict[str, Any], *, benchmark: str, method: str, algo: str = "d
 
     if run is not None:
         def checkpoint(step: int) -> None:
-            run.save_checkpoint(model, curve, status(False)["wall_s"])
+            run.save_checkpoint(model, curve.state(), status(False)["wall_s"])
             run.write_progress(curve.frame(), status(False))
 
         callbacks.append(Every(checkpoint_every or max(10_000, spec.steps // 20), checkpoint))
     if eval_callback is not None:
         callbacks.append(Every(eval_every, lambda step: eval_callback(model, step)))
     if progress:
-        callbacks.append(ProgressBar(spec.steps, f"{spec.benchmark} {spec.method} seed {seed}"))
+        callbacks.append(ProgressBar(spec.steps, run_id(spec, seed)))
 
     if model.num_timesteps < spec.steps:
         try:
             model.learn(total_timesteps=spec.steps - model.num_timesteps, callback=CallbackList(callbacks),
                         reset_num_timesteps=state is None)
         except TrainingDiverged as exc:
-            raise TrainingDiverged(f"{spec.benchmark} {spec.method} seed {seed}: {exc} "
+            raise TrainingDiverged(f"{run_id(spec, seed)}: {exc} "
                                    f"(after {model.num_timesteps} steps)") from None
     final = status(True)
     if run is not None:

@@ -1,11 +1,14 @@
-"""The hyperparameter schema: the paper's table, validation messages, search space, run files."""
+"""The hyperparameter schema: the paper's table, validation messages, search space, run files,
+and that it is the one home of the defaults."""
+import dataclasses
 from pathlib import Path
 
 import optuna
 import pytest
 
 from envs.errors import InputError
-from hpo import schema
+from envs.wrappers import SecConfig
+from hpo import agents, schema
 
 STUDIES = Path(__file__).resolve().parents[1] / "studies"
 
@@ -138,3 +141,29 @@ def test_run_file_errors(tmp_path):
     bad.write_text("method: ddpg\nsteps: 1000\nconfig:\n  batch_size: 64\n")
     spec = schema.read_run_file(bad, steps=2000, method=None, config={"tau": "0.01"})
     assert (spec.steps, spec.method, spec.config["batch_size"], spec.config["tau"]) == (2000, "ddpg", 64, 0.01)
+
+
+SEC_FIELDS = [f.name for f in dataclasses.fields(SecConfig) if f.name != "total_steps"]
+
+
+def test_sec_config_is_the_schemas_values_for_every_sec_field():
+    config = schema.paper_config("grid", "sec-ddpg")
+    sec = agents.sec_config(config, "sec-ddpg", total_steps=1000)
+    assert set(SEC_FIELDS) <= set(schema.FIELDS)                  # named as the schema's fields
+    assert {name: getattr(sec, name) for name in SEC_FIELDS} == {name: schema.FIELDS[name].default
+                                                                  for name in SEC_FIELDS}
+    assert sec.total_steps == 1000
+    assert agents.sec_config(schema.paper_config("grid", "ddpg"), "ddpg", total_steps=1000) is None
+
+
+@pytest.mark.parametrize("name", SEC_FIELDS)
+def test_a_changed_schema_default_reaches_validate_and_sec_config(name, monkeypatch):
+    # no second copy of a default: change the schema's and everything built from a config follows
+    old = schema.FIELDS[name]
+    new = dataclasses.replace(old, default=old.low + 0.5 * (old.default - old.low))
+    monkeypatch.setitem(schema.FIELDS, name, new)
+    monkeypatch.setattr(schema, "_FIELDS", [new if f is old else f for f in schema._FIELDS])
+    config = schema.validate({}, "sec-ddpg")
+    assert config[name] == new.default != old.default
+    assert schema.RunSpec(config={}).config[name] == new.default
+    assert getattr(agents.sec_config(config, "sec-ddpg", total_steps=1000), name) == new.default

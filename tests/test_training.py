@@ -15,7 +15,8 @@ from envs.testcases import get_test_case
 from hpo import agents, schema
 from hpo.cli import main
 from hpo.evaluation import evaluate_agent, evaluate_model, load_agent
-from hpo.training import TrainingDiverged, read_run_record, train
+from hpo.runs import read_run_record
+from hpo.training import TrainingDiverged, train
 
 pytestmark = pytest.mark.slow
 
@@ -24,10 +25,14 @@ TINY = {"actor_layers": 1, "actor_neurons": 16, "critic_layers": 1, "critic_neur
 STEPS = 1500
 
 
-def tiny_train(out_dir=None, **kwargs):
-    options = dict(benchmark="grid", method="sec-ddpg", seed=0, steps=STEPS, out_dir=out_dir, progress=False)
+def tiny_spec(method="sec-ddpg", algo="ddpg", steps=STEPS, **config):
+    return schema.RunSpec("grid", method, algo, steps, dict(TINY, **config))
+
+
+def tiny_train(out_dir=None, steps=STEPS, **kwargs):
+    options = dict(seed=0, out_dir=out_dir, progress=False)
     options.update(kwargs)
-    return train(dict(TINY), **options)
+    return train(tiny_spec(steps=steps), **options)
 
 
 @pytest.fixture(scope="module")
@@ -50,15 +55,15 @@ def test_run_directory_and_eval_callback(reference_run):
         p.name for p in result.out_dir.iterdir()}
     assert not (result.out_dir / "checkpoint").exists()          # removed once the run finished
     record = read_run_record(result.out_dir)
-    assert (record["seed"], record["steps"], record["method"], record["algo"]) == (0, STEPS, "sec-ddpg", "ddpg")
-    assert record["config"] == schema.validate(TINY, "sec-ddpg")
-    assert {"torch", "stable-baselines3", "gymnasium", "numpy", "optuna"} <= set(record["versions"])
-    assert record["git_revision"]
+    assert (record.seed, record.steps, record.method, record.algo) == (0, STEPS, "sec-ddpg", "ddpg")
+    assert record.config == schema.validate(TINY, "sec-ddpg")
+    assert {"torch", "stable-baselines3", "gymnasium", "numpy", "optuna"} <= set(record.versions)
+    assert record.git_revision
     curve = result.curve
     assert list(curve["step"]) == list(range(200, STEPS + 1, 200)) and (curve["length"] == 200).all()
     # SEC penalties are on during training and r = (r_task + r_P + r_I)/(1 + kappas) is not r_task
     assert (curve["penalty_p"] < 0).all() and (curve["penalty_i"] < 0).all()
-    assert not np.allclose(curve["reward"], curve["reward_task"] * (1 - record["config"]["gamma"]))
+    assert not np.allclose(curve["reward"], curve["reward_task"] * (1 - record.config["gamma"]))
     pd.testing.assert_frame_equal(pd.read_parquet(result.out_dir / "curve.parquet"), curve)
     assert json.loads((result.out_dir / "status.json").read_text())["finished"] is True
 
@@ -159,21 +164,20 @@ def test_learning_rate_schedule_hand_computed():
 
 
 def test_trained_optimizers_follow_the_schedule_and_the_paper_update_rule():
-    config = dict(TINY, learning_rate=1e-3, final_learning_rate=2e-4, lr_decay_start=0.0, lr_decay_end=0.5,
-                  train_freq=4, optimizer="RMSprop")
-    model = train(config, benchmark="grid", method="ddpg", seed=0, steps=800, out_dir=None, progress=False).model
+    spec = tiny_spec("ddpg", steps=800, learning_rate=1e-3, final_learning_rate=2e-4, lr_decay_start=0.0,
+                     lr_decay_end=0.5, train_freq=4, optimizer="RMSprop")
+    model = train(spec, seed=0, progress=False).model
     for optimizer in (model.policy.actor.optimizer, model.policy.critic.optimizer):
         assert isinstance(optimizer, torch.optim.RMSprop)
         assert optimizer.param_groups[0]["lr"] == pytest.approx(2e-4)
     # one gradient step per env step after the warm-up (SB3 gradient_steps=-1 with train_freq steps)
-    assert model._n_updates == 800 - config.get("learning_starts", 100)
+    assert model._n_updates == 800 - spec.config["learning_starts"]
     assert model.action_space.shape == (3,) and model.get_env().envs[0].unwrapped.episode_steps == 200
 
 
 @pytest.mark.parametrize("algo", ["td3", "sac"])
 def test_td3_and_sac_train_and_reload(tmp_path, algo):
-    result = train(dict(TINY), benchmark="grid", method="sec-ddpg", algo=algo, seed=0, steps=400,
-                   out_dir=tmp_path, progress=False)
+    result = train(tiny_spec(algo=algo, steps=400), seed=0, out_dir=tmp_path, progress=False)
     assert len(result.curve) == 2
     record = read_run_record(tmp_path)
     assert evaluate_agent(tmp_path, hpo_case()).mean_reward == evaluate_model(result.model, record, hpo_case()).mean_reward
@@ -205,7 +209,7 @@ def test_cli_train_then_evaluate_the_agent(tmp_path, capsys):
     assert main(["train", "--config", str(run_file), "--seed", "2", "--out", str(out), "--no-progress",
                  "--set", "tau=0.01"]) == 0
     record = read_run_record(out)
-    assert (record["method"], record["seed"], record["steps"], record["config"]["tau"]) == ("ddpg", 2, 400, 0.01)
+    assert (record.method, record.seed, record.steps, record.config["tau"]) == ("ddpg", 2, 400, 0.01)
     capsys.readouterr()
     assert main(["evaluate", "--agent", str(out), "--testcase", "steady-state", "--json"]) == 0
     printed = json.loads(capsys.readouterr().out)
