@@ -27,7 +27,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from hpo import agents, schema
 from hpo.training import DivergenceGuard, LossGuard, SecSchedule, find_sec_wrapper
 
-SMALL_NETS = {"critic_layers": 2, "critic_neurons": 64}   # studies/small_grid_*.yaml
+SMALL_NETS = {"critic_layers": 2, "critic_neurons": 64}   # studies/runs/small_grid_*.yaml
 ATEN = torch.ops.aten
 
 

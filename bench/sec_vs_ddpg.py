@@ -1,7 +1,7 @@
 """The paper's central claim at a small budget: SEC-DDPG vs plain DDPG on the grid steady state.
 
-Trains K seeds of each method from the small-budget run files (studies/small_grid_sec.yaml and
-studies/small_grid_ddpg.yaml: the paper's configuration with a 2 x 64 critic), scores each agent
+Trains K seeds of each method from the small-budget run files (studies/runs/small_grid_sec.yaml and
+studies/runs/small_grid_ddpg.yaml: the paper's configuration with a 2 x 64 critic), scores each agent
 on the grid steady-state test case (SPEC section 5: 20 loads x 500 steps, skip 100, measured and
 noise-free), and prints every value with the medians and interquartile means. Small budgets give
 bimodal SEC results (SPEC section 8), hence several seeds and robust aggregates.
@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-STUDIES = Path(__file__).resolve().parents[1] / "studies"
+STUDIES = Path(__file__).resolve().parents[1] / "studies" / "runs"
 RUN_FILES = {"sec-ddpg": STUDIES / "small_grid_sec.yaml", "ddpg": STUDIES / "small_grid_ddpg.yaml"}
 
 

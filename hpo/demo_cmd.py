@@ -1,7 +1,7 @@
 """`sec-hpo demo`: the main job end to end at a small budget, on SQLite, in one folder.
 
 1. the PI baselines on every grid test case (the numbers the paper's PI column is compared with);
-2. a tiny SEC-DDPG HPO study (studies/demo_grid_sec.yaml: a few trials, 2 worker processes);
+2. a tiny SEC-DDPG HPO study (studies/search/demo_grid_sec.yaml: a few trials, 2 worker processes);
 3. the study's best configuration, written as a run file and trained once more from it;
 4. that agent against the PI on the grid steady-state test.
 A second `demo` into the same folder resumes the study instead of starting over.
@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-STUDY_FILE = Path(__file__).resolve().parents[1] / "studies" / "demo_grid_sec.yaml"
+STUDY_FILE = Path(__file__).resolve().parents[1] / "studies" / "search" / "demo_grid_sec.yaml"
 STUDY_NAME = "demo_grid_sec"
 
 
@@ -43,13 +43,10 @@ def pi_baseline_table(out: Path) -> Path:
 
 
 def run_study(out: Path) -> str:
-    import optuna
+    from hpo import storage, studies
 
-    from hpo import studies
-
-    database = (out / "studies.db").resolve()
-    url = f"sqlite:///{database}"
-    if database.exists() and STUDY_NAME in optuna.get_all_study_names(url):
+    url = f"sqlite:///{(out / 'studies.db').resolve()}"
+    if storage.study_exists(url, STUDY_NAME):
         status = studies.resume(STUDY_NAME, storage_url=url)
     else:
         status = studies.launch(STUDY_FILE, name=STUDY_NAME, storage_url=url, enqueue_paper=True)

@@ -29,12 +29,18 @@ from typing import Any, Iterator
 import optuna
 from optuna.trial import FrozenTrial, TrialState
 
+from hpo import storage
+
 log = logging.getLogger(__name__)
 
 # user attrs a holder writes while it runs a trial; a retry starts without them
 HOLDER_ATTRS = ("worker", "host", "pid", "process_key")
 RUN_ATTRS = (*HOLDER_ATTRS, "fail_reason", "prune_reason", "objective_s")
-RETRY_HISTORY = "retry_history"    # system attr: numbers of the trials this one retries, oldest first
+# Optuna's own retry attributes (RetryHeartbeatStaleTrialCallback.retried_trial_number / retry_history
+# read them): the original trial's number and the numbers of the trials this one retries, oldest first
+FAILED_TRIAL = "failed_trial"
+RETRY_HISTORY = "retry_history"
+GIVEN_BACK = "given_back"          # user attr of a new trial failed unrun because the budget was full
 
 
 @dataclass(frozen=True)
@@ -129,12 +135,12 @@ def heartbeat(study: optuna.Study, trial: optuna.Trial, interval_s: int) -> Iter
     optuna's own heartbeat comes with Study.optimize, which also fails heartbeat-stale trials by
     the heartbeat alone; the workers use ask/tell so that the rules above decide.
     """
-    storage, stop = study._storage, threading.Event()
+    stop = threading.Event()
 
     def beat() -> None:
         while True:
             try:
-                storage.record_heartbeat(trial._trial_id)
+                storage.record_heartbeat(study, trial)
             except Exception as exc:       # a missed beat is not fatal; a run of them makes the trial stale
                 log.warning("trial %d: heartbeat not recorded (%s)", trial.number, exc)
             if stop.wait(interval_s):
@@ -154,8 +160,7 @@ def stale_trials(study: optuna.Study, policy: LeasePolicy) -> list[tuple[FrozenT
     running = study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
     if not running:
         return []
-    storage = study._storage     # the heartbeat query is storage-level in optuna, no Study method
-    expired = set(storage._get_stale_trial_ids(study._study_id)) if storage.get_heartbeat_interval() else set()
+    expired = storage.expired_trials(study)
     now = datetime.datetime.now()
     stale = []
     for trial in running:
@@ -163,7 +168,7 @@ def stale_trials(study: optuna.Study, policy: LeasePolicy) -> list[tuple[FrozenT
         if holder is not None and holder.is_local():
             if not holder.is_alive():
                 stale.append((trial, f"worker {holder.worker} (pid {holder.pid} on {holder.host}) is gone"))
-        elif trial._trial_id in expired:
+        elif trial.number in expired:
             stale.append((trial, policy.expired_reason))
         elif holder is None and trial.datetime_start and \
                 (now - trial.datetime_start).total_seconds() > policy.grace_s:
@@ -186,12 +191,19 @@ def reap_stale(study: optuna.Study, policy: LeasePolicy) -> list[int]:
 
 def mark_failed(study: optuna.Study, trial: FrozenTrial, reason: str) -> bool:
     """Fail a RUNNING trial some other process holds; False if another process finished it first."""
-    storage = study._storage
-    try:
-        storage.set_trial_user_attr(trial._trial_id, "fail_reason", reason)
-        return storage.set_trial_state_values(trial._trial_id, state=TrialState.FAIL)
-    except optuna.exceptions.UpdateFinishedTrialError:
-        return False
+    return storage.fail_trial(study, trial, {"fail_reason": reason})
+
+
+def was_queued(study: optuna.Study, trial: optuna.Trial) -> bool:
+    """Whether `trial` came from the queue (an enqueued trial or a retry) rather than the sampler."""
+    attrs = storage.frozen_trial(study, trial).system_attrs
+    return "fixed_params" in attrs or FAILED_TRIAL in attrs
+
+
+def give_back(study: optuna.Study, trial: optuna.Trial) -> None:
+    """Fail a new trial that this process holds and has not run: the budget was full (not re-queued)."""
+    storage.fail_trial(study, trial, {"fail_reason": "budget reached while the trial was created; not run",
+                                      GIVEN_BACK: True})
 
 
 def requeue(study: optuna.Study, trial: FrozenTrial, *, policy: LeasePolicy, reason: str) -> int | None:
@@ -206,9 +218,8 @@ def requeue(study: optuna.Study, trial: FrozenTrial, *, policy: LeasePolicy, rea
     retry = optuna.trial.create_trial(
         state=TrialState.WAITING, params=trial.params, distributions=trial.distributions,
         user_attrs={**user_attrs, "retry_reason": reason},
-        system_attrs={**trial.system_attrs, RETRY_HISTORY: history})
-    storage = study._storage     # Study.add_trial does not return the new trial
-    number = storage.get_trial_number_from_id(storage.create_new_trial(study._study_id, template_trial=retry))
+        system_attrs={**trial.system_attrs, FAILED_TRIAL: history[0], RETRY_HISTORY: history})
+    number = storage.add_trial(study, retry)
     log.warning("trial %d failed (%s); re-queued as trial %d with the same parameters", trial.number, reason, number)
     return number
 

@@ -10,7 +10,7 @@ defaults and raises `InputError` naming the field and its allowed range. Step-va
 (decay starts and ends, the buffer size) are fractions of the training budget N, so a config
 transfers across budgets; episode length, train frequency and learning starts are env steps.
 
-Run file (YAML; studies/paper_*, authors_*, small_*.yaml; every key optional):
+Run file (YAML; studies/runs/: paper_*, authors_*, small_*.yaml; every key optional):
 
     benchmark: grid          # grid | drive
     method: sec-ddpg         # sec-ddpg | ddpg
@@ -21,7 +21,7 @@ Run file (YAML; studies/paper_*, authors_*, small_*.yaml; every key optional):
       critic_neurons: 64
 
 `read_run_file(path)` validates it and returns a `RunSpec`. `paper_config` is the paper's
-configuration; studies/authors_*.yaml hold what the authors' code effectively ran.
+configuration; studies/runs/authors_*.yaml hold what the authors' code effectively ran.
 """
 from __future__ import annotations
 
@@ -116,7 +116,7 @@ _FIELDS = [
           1e-6, 5e-2, log=True),
     Field("lr_decay_start", "float", 0.275, "step where the linear learning-rate decay starts",
           "k_alpha0", 0.0, 1.0, unit="fraction of N"),
-    # the paper's 0.324 = 1.62e6 / 5e6; the authors' code ended at start + 0.324 (studies/authors_*)
+    # the paper's 0.324 = 1.62e6 / 5e6; the authors' code ended at start + 0.324 (studies/runs/authors_*)
     Field("lr_decay_end", "float", 0.324, "step where the decay reaches the final rate (>= start)",
           "k_alpha1", 0.0, 1.0, unit="fraction of N"),
     Field("final_learning_rate", "float", 3.13e-4, "learning rate after the decay (<= alpha)",

@@ -1,4 +1,5 @@
-"""The one module that opens study storage: studies, sweeps and reports go through it.
+"""The one module that opens and queries study storage: studies, sweeps and reports go through it
+(nothing else touches optuna's storage objects or their private parts).
 
 The storage URL is the only thing that changes between a laptop and a cluster. The default is
 an SQLite file in the working directory; `postgresql://user@host/db` works unchanged.
@@ -27,6 +28,7 @@ import sqlalchemy.event
 import sqlalchemy.exc
 from optuna.storages import BaseStorage, RDBStorage
 from optuna.storages._heartbeat import BaseHeartbeat
+from optuna.trial import FrozenTrial, TrialState
 from sqlalchemy.engine import make_url
 
 from envs.errors import InputError
@@ -153,12 +155,18 @@ def _sqlite_pragmas(connection: sqlite3.Connection, record) -> None:
     connection.execute("PRAGMA synchronous = NORMAL")
 
 
+def _connect_read_only(path: Path) -> sqlite3.Connection:
+    return sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=BUSY_TIMEOUT_S, check_same_thread=False)
+
+
 def open_storage(url: str | None = None, *, create: bool = False, heartbeat_s: int | None = None,
-                 grace_s: int | None = None) -> RetryingRDBStorage:
+                 grace_s: int | None = None, read_only: bool = False) -> RetryingRDBStorage:
     """Open the storage at `url` (None = the default SQLite file in the working directory).
 
     `create=False` refuses a missing SQLite file instead of making an empty one. `heartbeat_s`
     and `grace_s` set optuna's trial heartbeat (hpo.lease.LeasePolicy.storage_options).
+    `read_only=True` (status, export) opens an SQLite file without writing to it, so it works on
+    a read-only file or mount.
     """
     url = resolve_url(url)
     path = sqlite_path(url)
@@ -166,9 +174,17 @@ def open_storage(url: str | None = None, *, create: bool = False, heartbeat_s: i
     if path is not None:
         if not create and not path.exists():
             raise InputError(f"--storage: no study database at {path}")
-        check_writable(url)
-        retry_locked(_enable_wal, path)
-        engine_kwargs["connect_args"] = {"timeout": BUSY_TIMEOUT_S}
+        if path.exists() and not path.is_file():
+            raise InputError(f"--storage: {path} is not a file")
+        if read_only:
+            engine_kwargs["creator"] = functools.partial(_connect_read_only, path)
+        else:
+            check_writable(url)
+            try:
+                retry_locked(_enable_wal, path)
+            except sqlite3.DatabaseError as exc:
+                raise InputError(f"--storage: {path} is not a usable SQLite database ({exc})") from None
+            engine_kwargs["connect_args"] = {"timeout": BUSY_TIMEOUT_S}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         try:
@@ -176,10 +192,10 @@ def open_storage(url: str | None = None, *, create: bool = False, heartbeat_s: i
             opened = retry_locked(RetryingRDBStorage, url, engine_kwargs=engine_kwargs,
                                   heartbeat_interval=heartbeat_s, grace_period=grace_s,
                                   retry_if=lambda exc: is_locked_error(exc) or is_schema_race(exc))
-        except (sqlalchemy.exc.OperationalError, optuna.exceptions.StorageInternalError) as exc:
+        except (sqlalchemy.exc.DatabaseError, optuna.exceptions.StorageInternalError) as exc:
             raise InputError(f"--storage: cannot open {make_url(url).render_as_string()}: "
                              f"{str(exc.__cause__ or exc).splitlines()[0]}") from None
-    if path is not None:
+    if path is not None and not read_only:
         # optuna made the engine: attach the pragmas, then drop the connections it opened without them
         sqlalchemy.event.listen(opened.engine, "connect", _sqlite_pragmas)
         opened.engine.dispose()
@@ -195,7 +211,12 @@ def create_study(storage: BaseStorage, name: str) -> optuna.Study:
     if name in study_names(storage):
         raise InputError(f"study {name!r} already exists in {_where(storage)}; continue it with "
                          f"`sec-hpo study resume {name}` or pick another --name")
-    return optuna.create_study(storage=storage, study_name=name, direction="maximize")
+    try:
+        return optuna.create_study(storage=storage, study_name=name, direction="maximize")
+    except optuna.exceptions.DuplicatedStudyError:
+        # another process created it between the check above and here
+        raise InputError(f"study {name!r} already exists in {_where(storage)} (created by another process "
+                         "just now); pick another --name") from None
 
 
 def load_study(storage: BaseStorage, name: str, *, sampler: optuna.samplers.BaseSampler | None = None,
@@ -210,3 +231,61 @@ def load_study(storage: BaseStorage, name: str, *, sampler: optuna.samplers.Base
 def _where(storage: BaseStorage) -> str:
     url = getattr(storage, "url", None)
     return make_url(url).render_as_string() if url else "the storage"
+
+
+def study_exists(url: str, name: str) -> bool:
+    """Whether `url` (an existing database) holds a study `name`; False for a missing SQLite file."""
+    path = sqlite_path(resolve_url(url))
+    if path is not None and not path.exists():
+        return False
+    return name in study_names(open_storage(url))
+
+
+NAME_MAX = 200
+
+
+def check_study_name(name: str) -> str:
+    """A study or sweep name: printable, no path separators (names become file names in exports)."""
+    if not name or not name.strip():
+        raise InputError("--name must not be empty")
+    if len(name) > NAME_MAX:
+        raise InputError(f"--name: at most {NAME_MAX} characters, got {len(name)}")
+    bad = [c for c in name if c in "/\\" or not c.isprintable()]
+    if bad or name in (".", ".."):
+        raise InputError(f"--name {name[:60]!r}: no path separators, '..' or control characters")
+    return name
+
+
+# --- trials: what hpo.lease and hpo.workers need below optuna's public Study API -------------------
+
+def record_heartbeat(study: optuna.Study, trial: optuna.Trial) -> None:
+    study._storage.record_heartbeat(trial._trial_id)
+
+
+def expired_trials(study: optuna.Study) -> set[int]:
+    """Numbers of the RUNNING trials whose heartbeat is older than the storage's grace period."""
+    opened = study._storage
+    if not opened.get_heartbeat_interval():
+        return set()
+    # optuna answers this query only at the storage level (its own stale-trial reaper uses it)
+    return {opened.get_trial_number_from_id(trial_id) for trial_id in opened._get_stale_trial_ids(study._study_id)}
+
+
+def frozen_trial(study: optuna.Study, trial: optuna.Trial | FrozenTrial) -> FrozenTrial:
+    return study._storage.get_trial(trial._trial_id)
+
+
+def fail_trial(study: optuna.Study, trial: optuna.Trial | FrozenTrial, attrs: dict[str, Any]) -> bool:
+    """Set `attrs` on a RUNNING trial and fail it; False if another process finished it first."""
+    try:
+        for key, value in attrs.items():
+            study._storage.set_trial_user_attr(trial._trial_id, key, value)
+        return study._storage.set_trial_state_values(trial._trial_id, state=TrialState.FAIL)
+    except optuna.exceptions.UpdateFinishedTrialError:
+        return False
+
+
+def add_trial(study: optuna.Study, template: FrozenTrial) -> int:
+    """Add `template` (e.g. a WAITING retry) to the study; returns its number (Study.add_trial does not)."""
+    trial_id = study._storage.create_new_trial(study._study_id, template_trial=template)
+    return study._storage.get_trial_number_from_id(trial_id)

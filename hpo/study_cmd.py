@@ -17,7 +17,7 @@ def register(subparsers) -> None:
         "study", help="hyperparameter studies: launch, resume, status, export, best",
         description="Optuna studies over the DDPG + SEC hyperparameters (or the grid PI's gains), run by "
                     "parallel worker processes on one database. A study is defined by a YAML file under "
-                    "studies/ (format: hpo/studies.py).")
+                    "studies/search/ (format: README, 'Study definition files').")
     commands = parser.add_subparsers(dest="study_command", metavar="SUBCOMMAND", required=True)
 
     launch = commands.add_parser("launch", help="create a study from a definition file and run it",

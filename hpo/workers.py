@@ -199,6 +199,10 @@ def trial_counts(study: optuna.Study) -> dict[TrialState, int]:
     return counts
 
 
+def finished_count(study: optuna.Study) -> int:
+    return len(study.get_trials(deepcopy=False, states=FINISHED))
+
+
 def wants_work(study: optuna.Study, budget: int) -> bool:
     """Queued trials always run; a new one only while finished + running trials stay under budget."""
     counts = trial_counts(study)
@@ -207,11 +211,27 @@ def wants_work(study: optuna.Study, budget: int) -> bool:
     return sum(counts[state] for state in FINISHED) + counts[TrialState.RUNNING] < budget
 
 
+def over_budget(study: optuna.Study, trial: optuna.Trial, budget: int) -> bool:
+    """Whether the new `trial` (asked after `wants_work` said yes) exceeds the budget after all.
+
+    Several workers may pass `wants_work` at the same moment. The running trials then share the
+    slots left (budget - finished) in the order of their numbers, so exactly the trials beyond the
+    budget give themselves back, whichever process looks first.
+    """
+    trials = study.get_trials(deepcopy=False, states=(*FINISHED, TrialState.RUNNING))
+    slots = budget - sum(t.state in FINISHED for t in trials)
+    running = sorted(t.number for t in trials if t.state == TrialState.RUNNING)
+    return trial.number not in running[:max(slots, 0)]
+
+
 def run_trials(worker: Worker, study: optuna.Study, objective: Callable[[optuna.Trial], float], *,
-               budget: int, policy: lease.LeasePolicy, base_seed: int, signals: StopSignals | None = None) -> None:
+               budget: int, policy: lease.LeasePolicy, trial_seed: Callable[[int], int],
+               signals: StopSignals | None = None) -> None:
     """Run trials of `study` until `budget` trials have finished, the study is halted or a stop
     signal arrives (`signals`: default the process's SIGTERM/SIGINT handlers).
-    A trial without a `seed` user attr gets `base_seed + trial.number`."""
+    A trial without a `seed` user attr gets `trial_seed(trial.number)`. A new trial that turns out
+    to exceed the budget (another worker took the last slot at the same moment) is given back:
+    failed with `given_back` set, before it ran anything."""
     signals = signals or StopSignals.install()
     holder = lease.Holder.current(worker.index)
     while not signals.received:
@@ -222,8 +242,11 @@ def run_trials(worker: Worker, study: optuna.Study, objective: Callable[[optuna.
             # optuna's note that its heartbeat expects Study.optimize: hpo.lease beats here instead
             warnings.simplefilter("ignore", UserWarning)
             trial = study.ask()
+        if not lease.was_queued(study, trial) and over_budget(study, trial, budget):
+            lease.give_back(study, trial)
+            continue
         try:
-            run_trial(study, trial, objective, holder=holder, signals=signals, base_seed=base_seed, policy=policy)
+            run_trial(study, trial, objective, holder=holder, signals=signals, trial_seed=trial_seed, policy=policy)
         except optuna.exceptions.UpdateFinishedTrialError:
             # another process failed the trial as stale while it ran (its holder looked dead, e.g.
             # a remote worker paused past the grace period) and re-queued it: the retry owns it now
@@ -231,14 +254,15 @@ def run_trials(worker: Worker, study: optuna.Study, objective: Callable[[optuna.
 
 
 def run_trial(study: optuna.Study, trial: optuna.Trial, objective: Callable[[optuna.Trial], float], *,
-              holder: lease.Holder, signals: StopSignals, base_seed: int, policy: lease.LeasePolicy) -> None:
+              holder: lease.Holder, signals: StopSignals, trial_seed: Callable[[int], int],
+              policy: lease.LeasePolicy) -> None:
     """Run `objective` on `trial` under a heartbeat and tell the outcome: COMPLETE (FAIL for a
     NaN value), PRUNED, or FAIL with `fail_reason`. An interrupted trial and one that hit a code
     error are re-queued and the exception re-raised; a code error also halts the study."""
     for key, value in holder.attrs().items():
         trial.set_user_attr(key, value)
     if "seed" not in trial.user_attrs:
-        trial.set_user_attr("seed", base_seed + trial.number)
+        trial.set_user_attr("seed", trial_seed(trial.number))
     start = time.perf_counter()
     with lease.heartbeat(study, trial, policy.heartbeat_s):
         try:

@@ -7,7 +7,7 @@ import pytest
 from envs.errors import InputError
 from hpo import schema
 
-STUDIES = Path(__file__).resolve().parents[1] / "studies"
+STUDIES = Path(__file__).resolve().parents[1] / "studies" / "runs"
 
 
 def test_paper_config_matches_the_papers_absolute_table():
@@ -109,8 +109,8 @@ def test_suggest_rejects_sec_fields_for_ddpg_and_overlaps():
 
 
 def test_study_files_are_valid_and_paper_files_are_the_paper_config():
-    # run files (one agent each); studies/ also holds Optuna study files of another format
-    files = sorted(f for kind in ("paper", "authors", "small") for f in STUDIES.glob(f"{kind}_*.yaml"))
+    # studies/runs/ holds run files only (one agent each); study definitions are in studies/search/
+    files = sorted(STUDIES.glob("*.yaml"))
     assert {f.stem for f in files} == {f"{kind}_{b}_{m}" for kind in ("paper", "authors", "small")
                                       for b in ("grid", "drive") for m in ("sec", "ddpg")}
     for path in files:

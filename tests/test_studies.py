@@ -57,11 +57,12 @@ def running_trials(tmp_path: Path, name: str) -> list:
     return study.get_trials(states=(TrialState.RUNNING,))
 
 
-def start_launch(tmp_path: Path, path: Path) -> subprocess.Popen:
-    """`sec-hpo study launch` in its own process (the tests signal it and its workers)."""
+def start_launch(tmp_path: Path, path: Path, *flags: str) -> subprocess.Popen:
+    """`sec-hpo study launch` in its own process group (the tests signal it and its workers)."""
     return subprocess.Popen([sys.executable, "-m", "hpo.cli", "study", "launch", str(path), "--name", "pi",
-                             "--storage", url_of(tmp_path)], cwd=tmp_path, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+                             "--storage", url_of(tmp_path), *flags], cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(REPO)},
+                            start_new_session=True)
 
 
 def test_two_workers_share_one_sqlite_file(tmp_path, capfd):
@@ -70,13 +71,12 @@ def test_two_workers_share_one_sqlite_file(tmp_path, capfd):
     output = capfd.readouterr()
     assert "locked" not in output.out + output.err
     study = load(tmp_path, "pi")
-    trials = study.get_trials()
-    # two workers that check the budget at the same moment may both start one more trial
-    assert 8 <= len(trials) <= 9 and all(t.state == TrialState.COMPLETE for t in trials)
+    trials = study.get_trials(states=(TrialState.COMPLETE,))
+    assert len(trials) == 8
     assert len({tuple(sorted(t.params.items())) for t in trials}) == len(trials)
     assert {t.user_attrs["worker"] for t in trials} == {0, 1}
     assert trials[0].params == {"voltage_kp": 0.0, "voltage_ki": 182.0, "current_kp": 0.0308, "current_ki": 13.3584}
-    assert [t.user_attrs["seed"] for t in trials] == list(range(len(trials)))
+    assert [t.user_attrs["seed"] for t in trials] == [t.number for t in trials]
     assert result.finished == len(trials) and result.best_value == max(t.value for t in trials)
     with sqlite3.connect(tmp_path / "studies.db") as connection:
         assert connection.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
@@ -131,11 +131,69 @@ def test_kill_9_a_worker_then_resume(tmp_path):
     assert "is gone" in trials[victim.number].user_attrs["fail_reason"]
     retries = [t for t in trials if lease.retried_from(t) == victim.number]
     assert len(retries) == 1 and retries[0].state == TrialState.COMPLETE
+    # optuna's own reading of its retry attributes works on our retries
+    with pytest.warns(optuna.exceptions.ExperimentalWarning):
+        assert optuna.storages.RetryHeartbeatStaleTrialCallback.retried_trial_number(retries[0]) == victim.number
     assert retries[0].params == victim.params
     assert retries[0].user_attrs["seed"] == victim.user_attrs["seed"]
     for number, (params, value) in before.items():
         assert (trials[number].params, trials[number].value) == (params, value)
-    assert 6 <= sum(t.state == TrialState.COMPLETE for t in trials) <= 7     # see the two-worker test
+    assert sum(t.state == TrialState.COMPLETE for t in trials) == 6
+
+
+def test_resume_keeps_the_budget_and_workers_given_at_launch(tmp_path, capsys):
+    # the file says 4 trials and 1 worker; the launch says 6 and 2, then its process group is killed
+    path = pi_study(tmp_path / "pi.yaml", trials=4, workers=1, episodes=4, episode_steps=500)
+    launcher = start_launch(tmp_path, path, "--trials", "6", "--workers", "2")
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (
+            load_if_exists(tmp_path, "pi") and len(load(tmp_path, "pi").get_trials(states=(TrialState.COMPLETE,))) >= 1):
+        time.sleep(0.1)
+    os.killpg(launcher.pid, signal.SIGKILL)
+    launcher.communicate(timeout=30)
+    assert main(["study", "status", "pi", "--storage", url_of(tmp_path)]) == 0
+    assert "/6 finished" in capsys.readouterr().out
+    result = studies.resume("pi", storage_url=url_of(tmp_path))
+    assert result.budget == 6 and result.finished == 6
+    workers_used = {t.user_attrs["worker"] for t in load(tmp_path, "pi").get_trials(states=(TrialState.COMPLETE,))}
+    assert workers_used == {0, 1}
+    # a budget given on the command line later wins, and stays
+    assert studies.resume("pi", storage_url=url_of(tmp_path), trials=7).finished == 7
+    assert studies.status("pi", storage_url=url_of(tmp_path)).budget == 7
+
+
+def load_if_exists(tmp_path: Path, name: str) -> bool:
+    return bool(running_trials(tmp_path, name)) or (tmp_path / "studies.db").exists() and \
+        storage.study_exists(url_of(tmp_path), name)
+
+
+def test_a_new_trial_beyond_the_budget_is_given_back_unrun(tmp_path, monkeypatch):
+    # the race of fast trials: another worker takes the last slot between this worker's budget
+    # check and its ask (wants_work said yes on stale counts); the asked trial must not run
+    policy = lease.LeasePolicy(heartbeat_s=1, grace_s=5)
+    study = storage.create_study(storage.open_storage(url_of(tmp_path), create=True, **policy.storage_options()), "s")
+    ran = []
+
+    def objective(trial):
+        ran.append(trial.number)
+        return trial.suggest_float("x", 0, 1)
+
+    run = dict(budget=2, policy=policy, trial_seed=lambda n: n, signals=workers.StopSignals())
+    workers.run_trials(workers.Worker(0, 0), study, objective, **run)
+    assert ran == [0, 1]
+    answers = iter([True])
+    real = workers.wants_work
+    monkeypatch.setattr(workers, "wants_work", lambda study, budget: next(answers, None) or real(study, budget))
+    workers.run_trials(workers.Worker(0, 0), study, objective, **run)
+    assert ran == [0, 1]
+    extra = study.get_trials()[2]
+    assert extra.state == TrialState.FAIL and extra.user_attrs[lease.GIVEN_BACK] and not extra.params
+    counts = studies.results.state_counts(study.get_trials())
+    assert (counts["COMPLETE"], counts["FAIL"], counts["GIVEN_BACK"]) == (2, 0, 1)
+    # with one slot left, two new running trials share it in number order, whoever looks first
+    budget = 3
+    first, second = study.ask(), study.ask()
+    assert [workers.over_budget(study, t, budget) for t in (second, first)] == [True, False]
 
 
 def test_sigterm_fails_running_trials_and_requeues_them(tmp_path):
@@ -252,7 +310,7 @@ def test_code_error_halts_the_study(tmp_path):
     url = url_of(tmp_path)
     policy = lease.LeasePolicy(heartbeat_s=1, grace_s=5)
     study = storage.create_study(storage.open_storage(url, create=True, **policy.storage_options()), "broken")
-    run = dict(budget=5, policy=policy, base_seed=0, signals=workers.StopSignals())
+    run = dict(budget=5, policy=policy, trial_seed=lambda number: number, signals=workers.StopSignals())
     with pytest.raises(TypeError, match="a bug"):
         workers.run_trials(workers.Worker(0, 0), study, broken_objective, **run)
     trials = study.get_trials()
@@ -277,7 +335,7 @@ def test_a_trial_taken_over_while_it_ran_is_dropped_not_fatal(tmp_path):
             lease.requeue(study, frozen, policy=policy, reason="no heartbeat")
         return x
 
-    workers.run_trials(workers.Worker(0, 0), study, objective, budget=2, policy=policy, base_seed=0,
+    workers.run_trials(workers.Worker(0, 0), study, objective, budget=2, policy=policy, trial_seed=lambda n: n,
                        signals=workers.StopSignals())
     states = [t.state for t in study.get_trials()]
     assert states[0] == TrialState.FAIL and states.count(TrialState.COMPLETE) == 2
@@ -340,6 +398,6 @@ def test_agent_study_with_the_paper_trial(tmp_path):
 
 @pytest.mark.parametrize("name", ["grid_pi", "demo_grid_sec", "grid_sec", "drive_sec"])
 def test_study_definitions_under_studies_are_valid(name):
-    definition = studies.load_definition(REPO / "studies" / f"{name}.yaml")
+    definition = studies.load_definition(REPO / "studies" / "search" / f"{name}.yaml")
     assert definition.searched
     studies.paper_params(definition)

@@ -1,3 +1,4 @@
+# Study definition: one Optuna HPO study (format: README, "Study definition files") for `sec-hpo study launch studies/search/grid_pi.yaml`.
 # The grid's cascade PI (SPEC section 6): tune its four gains on the HPO objective set (SPEC
 # section 5: 100 seeded episodes x 1000 steps of the random load process, random initial state).
 # No training, so a trial costs one objective evaluation (about 7 s on one core).

@@ -1,8 +1,9 @@
+# Study definition: one Optuna HPO study (format: README, "Study definition files") for `sec-hpo study launch studies/search/grid_sec.yaml`.
 # The paper's search at its scale (section "DDPG Parameterization": more than 12 000 sampled
 # configurations, each validated on 100 000 steps of the random load process): SEC-DDPG on the
 # grid over the full hyperparameter table (hpo/schema.py). Cluster work (SPEC section 8: about
 # 2.8 h per trial on one core at the paper's best network sizes): run it on PostgreSQL, e.g.
-#   sec-hpo study launch studies/grid_sec.yaml --storage postgresql://user@db/sec --workers 32
+#   sec-hpo study launch studies/search/grid_sec.yaml --storage postgresql://user@db/sec --workers 32
 # on each node, or on SQLite on one multi-core machine.
 benchmark: grid
 method: sec-ddpg

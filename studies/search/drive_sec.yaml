@@ -1,7 +1,8 @@
+# Study definition: one Optuna HPO study (format: README, "Study definition files") for `sec-hpo study launch studies/search/drive_sec.yaml`.
 # SEC-DDPG on the drive (PMSM current control) over the full hyperparameter table, at the
 # grid study's scale. The paper tuned on the grid only and reused the configuration on the
 # drive; this is the study it did not run. Cluster work: run it on PostgreSQL, e.g.
-#   sec-hpo study launch studies/drive_sec.yaml --storage postgresql://user@db/sec --workers 32
+#   sec-hpo study launch studies/search/drive_sec.yaml --storage postgresql://user@db/sec --workers 32
 # The objective is the drive's HPO set (20 seeded episodes of random references, SPEC section 3's
 # training distribution), not the 20-reference test episode, so the test stays a test.
 benchmark: drive

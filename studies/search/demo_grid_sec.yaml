@@ -1,3 +1,4 @@
+# Study definition: one Optuna HPO study (format: README, "Study definition files") for `sec-hpo study launch studies/search/demo_grid_sec.yaml`.
 # `make demo`'s study: SEC-DDPG on the grid at a tiny budget, 2 workers, on SQLite. It shows the
 # machinery end to end in about a minute; the numbers mean nothing at this budget.
 # Network and batch sizes are fixed small (the search would otherwise draw 4 x 300 critics).

@@ -1,0 +1,29 @@
+"""Atomic file writes: write beside the target, then rename over it, so that a reader (or a
+kill -9 in the middle) sees the old file or the new one, never a torn one."""
+from __future__ import annotations
+
+import contextlib
+import os
+from pathlib import Path
+from typing import Iterator
+
+from envs.errors import InputError
+
+
+@contextlib.contextmanager
+def write_atomic(path: str | Path, option: str = "output") -> Iterator[Path]:
+    """Yield a temporary path next to `path`; on success it replaces `path`, on error it is removed.
+
+    An OSError of the write (read-only mount, full disk, permission) becomes an InputError naming
+    `option` and the file.
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise InputError(f"{option}: cannot write {path} ({exc.strerror or exc})") from None
+    finally:
+        with contextlib.suppress(OSError):
+            tmp.unlink()

@@ -1,0 +1,177 @@
+"""Agent studies (method sec-ddpg / ddpg): a trial trains `seeds_per_trial` agents with the
+hyperparameters the sampler draws from the schema's table and scores them on the objective."""
+from __future__ import annotations
+
+import functools
+import math
+import statistics
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+import optuna
+
+from envs.errors import InputError
+from hpo import schema
+from hpo.studies.parse import check_keys, count, mapping
+from hpo.studies.problems import Problem, diverged, make_test_case
+
+
+@dataclass(frozen=True)
+class AgentProblem(Problem):
+    KEYS: ClassVar[list[str]] = ["algo", "budget_steps", "evaluations", "search", "fixed"]
+
+    method: str
+    algo: str
+    budget_steps: int
+    evaluations: int = 1
+    search: Any = "all"             # "all" (the paper's table) or a list of schema fields
+    fixed: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def parse(cls, data: dict[str, Any], benchmark: str, method: str) -> AgentProblem:
+        algo = schema.check_choice("algo", data.get("algo", "ddpg"), schema.ALGOS)
+        if "budget_steps" not in data:
+            raise InputError("missing field 'budget_steps' (training steps per trial)")
+        budget = count("budget_steps", data["budget_steps"], 1, 10**10)
+        evaluations = count("evaluations", data.get("evaluations", 1), 1)
+        if evaluations > budget:
+            raise InputError(f"evaluations = {evaluations} must be in [1, budget_steps = {budget}]")
+        search = data.get("search", "all")
+        if search != "all":
+            if not isinstance(search, list) or not all(isinstance(name, str) for name in search):
+                raise InputError("search: expected 'all' or a list of hyperparameter names")
+            for name in search:
+                schema.field_for(name, method, algo)
+        fixed = mapping("fixed", data.get("fixed") or {})
+        for name in fixed:
+            schema.field_for(name, method, algo)
+        if search != "all":
+            both = [name for name in search if name in fixed]
+            if both:
+                raise InputError(f"search: {both[0]} is both searched and fixed")
+        # the fixed values must make a valid config with the table's defaults for the rest
+        schema.validate(fixed, method, algo)
+        problem = cls(method, algo, budget, evaluations, search, fixed)
+        if not problem.searched:
+            raise InputError("search: empty search space (every searched field is fixed)")
+        return problem
+
+    @property
+    def searched(self) -> list[str]:
+        names = schema.search_fields(self.method, self.algo) if self.search == "all" else list(self.search)
+        return [name for name in names if name not in self.fixed]
+
+    @property
+    def report_every(self) -> int:
+        return max(1, self.budget_steps // self.evaluations)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"algo": self.algo, "budget_steps": self.budget_steps, "evaluations": self.evaluations,
+                "search": self.search, "fixed": self.fixed}
+
+    def problem_signature(self) -> dict[str, Any]:
+        return {"algo": self.algo, "budget_steps": self.budget_steps, "evaluations": self.evaluations}
+
+    def search_signature(self) -> dict[str, str]:
+        return {name: f"{schema.FIELDS[name].kind} {schema.FIELDS[name].range_text()}" for name in self.searched}
+
+    def objective(self, definition) -> AgentObjective:
+        return AgentObjective(definition)
+
+    def paper_params(self, definition) -> dict[str, Any]:
+        """The paper's best configuration as the study's trial params."""
+        config = schema.paper_config(definition.benchmark, self.method, self.algo)
+        derived = {d.field: d for d in schema.DERIVED.values()}
+        params = {}
+        for name in self.searched:
+            if name in derived:
+                d = derived[name]
+                params[d.name] = _invert(d, config[d.field], config[d.base])
+            else:
+                params[name] = config[name]
+        return params
+
+    def config_of(self, trial: optuna.trial.FrozenTrial) -> dict[str, Any]:
+        return schema.config_from_params(trial.params, self.method, self.fixed, self.algo)
+
+    def best_run_file(self, definition, trial: optuna.trial.FrozenTrial) -> dict[str, Any]:
+        """A run file (hpo.schema) that `sec-hpo train --config` and sweeps read."""
+        return {"benchmark": definition.benchmark, "method": self.method, "algo": self.algo,
+                "steps": self.budget_steps, "config": self.config_of(trial)}
+
+
+def _invert(param: schema.DerivedParam, target: float, base: float) -> float:
+    """The search value v with param.combine(v, base) = target (combine rises with v): bisection."""
+    low, high = param.low, param.high
+    for _ in range(200):
+        middle = math.sqrt(low * high) if param.log else 0.5 * (low + high)
+        if param.combine(middle, base) < target:
+            low = middle
+        else:
+            high = middle
+    return high
+
+
+def trial_seeds(seed: int, count: int) -> list[int]:
+    """The training seeds of a trial: its seed, then independent ones derived from it."""
+    if count == 1:
+        return [int(seed)]
+    return [int(s) for s in np.random.SeedSequence(int(seed)).generate_state(count) % 2 ** 31]
+
+
+def aggregate(values: list[float], how: str) -> float:
+    return float(statistics.median(values) if how == "median" else statistics.fmean(values))
+
+
+class AgentObjective:
+    """Train `seeds_per_trial` agents with the trial's config and score them on the test case.
+
+    Seed k's evaluation at training step s is reported at step k * budget_steps + s, so every
+    trial's intermediate values line up for the pruner.
+    """
+
+    def __init__(self, definition):
+        self.definition, self.problem = definition, definition.problem
+        objective = definition.objective
+        self.test_case = make_test_case(definition.benchmark, objective.test_case, objective.options)
+
+    def __call__(self, trial: optuna.Trial) -> float:
+        from hpo import training
+
+        d, p = self.definition, self.problem
+        config = schema.suggest(trial, p.method, searched=p.searched, fixed=p.fixed, algo=p.algo)
+        seeds = trial_seeds(trial.user_attrs["seed"], d.objective.seeds_per_trial)
+        trial.set_user_attr("seeds", seeds)
+        values, noise_free = [], []
+        for k, seed in enumerate(seeds):
+            report = functools.partial(self._report, trial, config, offset=k * p.budget_steps)
+            try:
+                result = training.train(config, benchmark=d.benchmark, method=p.method, algo=p.algo, seed=seed,
+                                        steps=p.budget_steps, out_dir=None, progress=False,
+                                        eval_callback=report, eval_every=p.report_every)
+                score = self._score(result.model, config)
+            except FloatingPointError as exc:
+                return diverged(trial, f"seed {seed}: {exc}", d.objective.on_diverged)
+            trial.report(score.mean_reward, k * p.budget_steps + p.budget_steps)
+            values.append(score.mean_reward)
+            noise_free.append(score.mean_reward_noise_free)
+        trial.set_user_attr("seed_values", values)
+        trial.set_user_attr("mean_reward_noise_free", aggregate(noise_free, d.objective.aggregate))
+        return aggregate(values, d.objective.aggregate)
+
+    def _score(self, model, config: dict[str, Any]):
+        from hpo.evaluation import evaluate_model
+
+        d = self.definition
+        result = evaluate_model(model, {"benchmark": d.benchmark, "method": self.problem.method, "config": config},
+                                self.test_case)
+        if not math.isfinite(result.mean_reward):
+            raise FloatingPointError(f"non-finite mean reward {result.mean_reward}")
+        return result
+
+    def _report(self, trial: optuna.Trial, config: dict[str, Any], model, step: int, *, offset: int) -> None:
+        value = self._score(model, config).mean_reward
+        trial.report(value, offset + step)
+        if trial.should_prune():
+            raise optuna.TrialPruned(f"value {value:.5g} at step {step}")

@@ -1,0 +1,148 @@
+"""Launching and resuming studies: the study row and its stored definition, then worker
+processes that run trials to the budget (hpo.workers), with stale trials reaped (hpo.lease).
+
+The budget and worker count given on the command line (`--trials`, `--workers`) are part of the
+study: they are stored with it and a later `resume` keeps them unless given new ones. A value the
+command line never set follows the definition file.
+"""
+from __future__ import annotations
+
+import functools
+import itertools
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import optuna
+
+from envs.errors import InputError
+from hpo import lease, storage
+from hpo import workers as worker_pool
+from hpo.studies.definition import (StudyDefinition, describe_changes, fingerprint, fingerprint_parts,
+                                    load_definition, make_pruner, make_sampler, parse_definition, provenance)
+
+log = logging.getLogger(__name__)
+
+OVERRIDES_ATTR = "overrides"       # study user attr: {"trials": n, "workers": n} set on the command line
+
+
+def open_study(url: str, name: str, *, sampler_seed: int | None = None,
+               read_only: bool = False) -> tuple[optuna.Study, StudyDefinition]:
+    """The study, on a storage with its lease's heartbeat, and its stored definition."""
+    study = storage.load_study(storage.open_storage(url, read_only=read_only), name)
+    if "definition" not in study.user_attrs:
+        raise InputError(f"study {name!r} was not made by `sec-hpo study launch` (no stored definition)")
+    definition = parse_definition(study.user_attrs["definition"])
+    sampler = make_sampler(definition.sampler, sampler_seed) if sampler_seed is not None else None
+    opened = storage.open_storage(url, read_only=read_only, **definition.lease.storage_options())
+    return storage.load_study(opened, name, sampler=sampler, pruner=make_pruner(definition)), definition
+
+
+def _store_definition(study: optuna.Study, definition: StudyDefinition, source: str | None,
+                      overrides: dict[str, int]) -> None:
+    study.set_user_attr("definition", definition.to_dict())
+    study.set_user_attr("fingerprint", fingerprint(definition))
+    study.set_user_attr("fingerprint_parts", fingerprint_parts(definition))
+    study.set_user_attr("source", source)
+    study.set_user_attr("provenance", provenance())
+    study.set_user_attr(OVERRIDES_ATTR, overrides)
+
+
+def _study_worker(url: str, name: str, worker: worker_pool.Worker) -> None:
+    """What each worker process runs: this study's trials with its own sampler seed."""
+    import warnings
+    warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+    study, definition = open_study(url, name, sampler_seed=worker.seed)
+    worker_pool.run_trials(worker, study, definition.problem.objective(definition), budget=definition.trials,
+                           policy=definition.lease, trial_seed=definition.trial_seed)
+
+
+def run(url: str, name: str) -> None:
+    """Run the stored definition of study `name` to its budget in its worker processes.
+
+    A pool ends short of the budget when a worker was killed after the others had stopped
+    taking trials; its re-queued trial then gets a new pool, as long as pools make progress.
+    """
+    study, definition = open_study(url, name)
+    launch_number = int(study.user_attrs.get("launches", 0)) + 1
+    study.set_user_attr("launches", launch_number)
+    study.set_user_attr(worker_pool.HALTED_ATTR, None)
+    lease.reap_stale(study, definition.lease)
+    progress = -1
+    for pool_number in itertools.count():
+        finished = worker_pool.finished_count(study)
+        if finished == progress or not worker_pool.wants_work(study, definition.trials):
+            return      # done, or the last pool finished nothing: what is left waits for `resume`
+        progress = finished
+        # new sampler seeds per pool: a resumed random sampler must not replay its draws
+        seeds = [int(s) for s in np.random.SeedSequence([definition.seed, launch_number, pool_number])
+                 .generate_state(definition.workers) % 2 ** 31]
+        try:
+            worker_pool.run_pool(functools.partial(_study_worker, url, name), seeds)
+        finally:
+            # every local worker has exited: their unfinished trials are stale now, not RUNNING
+            lease.reap_stale(study, definition.lease)
+
+
+def _given(trials: int | None, workers: int | None) -> dict[str, int]:
+    return {key: value for key, value in (("trials", trials), ("workers", workers)) if value is not None}
+
+
+def launch(path: str | Path, *, name: str | None = None, storage_url: str | None = None,
+           trials: int | None = None, workers: int | None = None, enqueue_paper: bool = False):
+    """Create the study of definition file `path` (name: the file's stem) and run it to its budget."""
+    from hpo.studies.results import status
+
+    overrides = _given(trials, workers)
+    definition = load_definition(path).with_overrides(**overrides)
+    name = storage.check_study_name(name if name is not None else Path(path).stem)
+    params = definition.problem.paper_params(definition) if enqueue_paper else None
+    url = storage.resolve_url(storage_url)
+    storage.check_writable(url)
+    study = storage.create_study(storage.open_storage(url, create=True), name)
+    _store_definition(study, definition, str(Path(path).resolve()), overrides)
+    if params is not None:
+        study.enqueue_trial(params, user_attrs={"source": "paper"})
+    run(url, name)
+    return status(name, storage_url=url)
+
+
+def resume(name: str, *, storage_url: str | None = None, trials: int | None = None, workers: int | None = None,
+           definition_path: str | Path | None = None, force: bool = False):
+    """Continue a study: reap its stale trials, then run to its budget (`trials` changes it).
+
+    The definition is re-read from `definition_path`, else from the file the study was launched
+    from if it still exists, else the stored copy is used; budget and workers set on an earlier
+    command line stay unless given again. A definition whose fingerprint differs from the study's
+    is refused unless `force` (then it is adopted).
+    """
+    from hpo.studies.results import status
+
+    url = storage.resolve_url(storage_url)
+    study, stored = open_study(url, name)
+    source = str(Path(definition_path).resolve()) if definition_path is not None else study.user_attrs.get("source")
+    read_file = definition_path is not None or (source is not None and Path(source).is_file())
+    overrides = {**study.user_attrs.get(OVERRIDES_ATTR, {}), **_given(trials, workers)}
+    definition = (load_definition(source) if read_file else stored).with_overrides(**overrides)
+    if fingerprint(definition) != study.user_attrs.get("fingerprint"):
+        changes = describe_changes(study.user_attrs.get("fingerprint_parts", {}), fingerprint_parts(definition))
+        if not force:
+            raise InputError(f"study {name!r}: {source if read_file else 'its definition'} changed since launch: "
+                             f"{changes or 'schema'}; "
+                             f"restore it, launch a new study with --name, or pass --force to adopt it")
+        log.warning("study %s adopts the changed definition (%s)", name, changes)
+    _warn_provenance(name, study.user_attrs.get("provenance", {}))
+    _store_definition(study, definition, source, overrides)
+    run(url, name)
+    return status(name, storage_url=url)
+
+
+def _warn_provenance(name: str, launched: dict[str, Any]) -> None:
+    now = provenance()
+    changed = [key for key, value in now["versions"].items() if launched.get("versions", {}).get(key) != value]
+    if changed:
+        log.warning("study %s: package versions changed since launch: %s", name, ", ".join(changed))
+    if launched.get("git_revision") not in (None, now["git_revision"]):
+        log.warning("study %s: code revision %s differs from launch (%s)", name, now["git_revision"][:12],
+                    str(launched["git_revision"])[:12])

@@ -1,0 +1,38 @@
+"""Small checks shared by the study-file parsers: each raises InputError naming the field."""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+
+from envs.errors import InputError
+
+
+def check_keys(data: dict[str, Any], allowed: list[str] | type, prefix: str = "") -> None:
+    """Refuse keys of `data` outside `allowed` (a list of names, or a dataclass's fields)."""
+    if dataclasses.is_dataclass(allowed):
+        allowed = [f.name for f in dataclasses.fields(allowed)]
+    for key in data:
+        if key not in allowed:
+            raise InputError(f"unknown field {prefix}{key!s}; allowed: {', '.join(allowed)}")
+
+
+def mapping(name: str, value: Any) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise InputError(f"{name}: expected a mapping, got {type(value).__name__}")
+    return dict(value)
+
+
+def count(name: str, value: Any, minimum: int, maximum: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum \
+            or (maximum is not None and value > maximum):
+        bound = f"in [{minimum}, {maximum}]" if maximum is not None else f">= {minimum}"
+        raise InputError(f"{name} = {value!r} must be an integer {bound}")
+    return int(value)
+
+
+def flag(name: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise InputError(f"{name} = {value!r} must be true or false")
+    return value

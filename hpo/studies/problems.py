@@ -1,0 +1,95 @@
+"""The kinds of study problem. A study's definition holds one problem object, which knows the
+definition keys it owns (`KEYS`), how to parse and sign them, how a trial runs (`objective`), the
+paper's parameters (`paper_params`) and what the best trial's run file says (`best_run_file`).
+The engine (hpo.studies.engine) calls these and never asks which kind it has.
+
+Kinds: `AgentProblem` (method sec-ddpg / ddpg: train agents with the trial's hyperparameters, in
+hpo.studies.agent_problem) and `PIProblem` (method pi: the benchmark's baseline PI with the
+trial's gains, in hpo.studies.pi_problem).
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, ClassVar
+
+import optuna
+
+from envs.errors import InputError
+from hpo import schema
+
+
+class Problem:
+    """What a kind of study problem offers the engine (see the module docstring)."""
+
+    KEYS: ClassVar[list[str]] = []
+    fixed: dict[str, Any]
+    report_every: int = 1              # training steps between intermediate values (pruners' step unit)
+
+    @classmethod
+    def parse(cls, data: dict[str, Any], benchmark: str, method: str) -> Problem:
+        raise NotImplementedError
+
+    @property
+    def searched(self) -> list[str]:
+        raise NotImplementedError
+
+    def to_dict(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def problem_signature(self) -> dict[str, Any]:
+        """What, beyond benchmark and method, a trial's value depends on (fingerprint part)."""
+        return {}
+
+    def search_signature(self) -> dict[str, str]:
+        raise NotImplementedError
+
+    def check_objective(self, objective) -> None:
+        """Refuse objective settings this kind cannot honour."""
+
+    def check_pruner(self, pruner) -> None:
+        """Refuse a pruner this kind gives nothing to prune on."""
+
+    def objective(self, definition) -> Callable[[optuna.Trial], float]:
+        raise NotImplementedError
+
+    def paper_params(self, definition) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def best_run_file(self, definition, trial: optuna.trial.FrozenTrial) -> dict[str, Any]:
+        raise NotImplementedError
+
+
+def kinds() -> dict[str, type[Problem]]:
+    """method -> problem kind."""
+    from hpo.studies.agent_problem import AgentProblem
+    from hpo.studies.pi_problem import PIProblem
+    return {**{method: AgentProblem for method in schema.METHODS}, "pi": PIProblem}
+
+
+METHODS = (*schema.METHODS, "pi")
+
+
+def kind_of(method: str) -> type[Problem]:
+    return kinds()[schema.check_choice("method", method, METHODS)]
+
+
+def check_benchmark(name: Any) -> str:
+    from envs.factory import BENCHMARKS
+    return schema.check_choice("benchmark", name, BENCHMARKS)
+
+
+def make_test_case(benchmark: str, name: str, options: dict[str, Any]):
+    """The benchmark's test case `name` with `options`; InputError for unknown names or options."""
+    from envs.testcases import get_test_case
+    try:
+        return get_test_case(benchmark, name, **options)
+    except TypeError as exc:
+        raise InputError(f"objective.options: {exc}") from None
+
+
+def diverged(trial: optuna.Trial, reason: str, on_diverged: str) -> float:
+    """Record why a run diverged; prune it, or return NaN (optuna fails the trial)."""
+    trial.set_user_attr("diverged", reason)
+    if on_diverged == "prune":
+        raise optuna.TrialPruned(f"diverged: {reason}")
+    return math.nan
