@@ -6,18 +6,19 @@ import argparse
 
 import numpy as np
 
-from envs.drive import SOLVERS, DriveEnv
-from envs.drive_cases import BLOCK_STEPS, stored_references
-from envs.drive_pi import DrivePI
-from envs.factory import wrap_for_agent
-from envs.wrappers import SecConfig
+from envs.agent_env import wrap_for_agent
+from envs.drive.cases import BLOCK_STEPS, stored_references
+from envs.drive.env import SOLVERS, DriveEnv
+from envs.drive.pi import DrivePI
+from hpo.agents import sec_config
+from hpo.schema import paper_config
 
 from bench._timing import env_steps_per_s
 
 
 def wrapped_env_steps_per_s(steps: int, solver: str) -> float:
     env = wrap_for_agent(DriveEnv(episode_steps=1000, reward_gamma=0.946, solver=solver),
-                         past_measurements=5, sec=SecConfig(total_steps=steps))
+                         past_measurements=5, sec=sec_config(paper_config("drive", "sec-ddpg"), "sec-ddpg", total_steps=steps))
     return env_steps_per_s(env, steps)
 
 

@@ -6,16 +6,18 @@ import time
 
 import numpy as np
 
-from envs.factory import make_agent_env
-from envs.grid import GridPlant
-from envs.wrappers import SecConfig
+from envs.agent_env import make_agent_env
+from envs.grid.plant import GridPlant
+from hpo.agents import sec_config
+from hpo.schema import paper_config
 
 from bench._timing import env_steps_per_s
 
 
 def wrapped_env_steps_per_s(steps: int) -> float:
     env = make_agent_env("grid", episode_steps=1000, past_measurements=5,
-                         sec=SecConfig(total_steps=steps), reward_gamma=0.946)
+                         sec=sec_config(paper_config("grid", "sec-ddpg"), "sec-ddpg", total_steps=steps),
+                         reward_gamma=0.946)
     return env_steps_per_s(env, steps)
 
 

@@ -1,2 +1,3 @@
-"""Benchmark plants and wrappers: grid plant + env, load process, drive env (GEM), SEC wrapper,
-features/rewards, PI baselines and test cases. Nothing here knows about RL training."""
+"""Benchmarks and wrappers: one package per benchmark (envs/grid, envs/drive) listed in
+envs.registry, the plant contract (envs.plant), the SEC and feature wrappers, the agent env stack,
+generic test cases and metrics. Nothing here knows about RL training."""

@@ -7,7 +7,9 @@ optional `reset()` (called at every episode start) and an optional `wrap_env(env
 the same loads, references and measurement noise.
 
 Metrics are mean per-step task rewards with gamma = 0 and no SEC penalties, read from
-`info["reward_task"]` (on measured signals) and `info["reward_noise_free"]` (true signals).
+`info["reward_task"]` (on measured signals) and `info["reward_noise_free"]` (true signals), and
+control metrics (RMS error, offset per axis) from the true `info["tracking_error"]` in physical
+units, over the same scored steps. The test cases themselves live in the benchmark packages.
 """
 from __future__ import annotations
 
@@ -18,24 +20,47 @@ import gymnasium as gym
 import numpy as np
 import pandas as pd
 
-from envs.errors import InputError
+
+
+class ScoredBlocks:
+    """A metric: the mean over scored blocks of the mean per-step reward in each block."""
+
+    def blocks(self, steps: int) -> list[slice]:
+        raise NotImplementedError
+
+    def __call__(self, rewards: np.ndarray) -> float:
+        return float(np.mean([rewards[block].mean() for block in self.blocks(len(rewards))]))
 
 
 @dataclass(frozen=True)
-class BlockMetric:
+class EpisodeMetric(ScoredBlocks):
+    """Mean over the whole episode (one block, every step scored)."""
+
+    def blocks(self, steps: int) -> list[slice]:
+        return [slice(0, steps)]
+
+
+@dataclass(frozen=True)
+class BlockMetric(ScoredBlocks):
     """Steady-state metric: mean over blocks j of mean(r[block j][skip:])."""
 
     block_steps: int
     skip_steps: int
 
-    def __call__(self, rewards: np.ndarray) -> float:
-        blocks = len(rewards) // self.block_steps
-        return float(np.mean([rewards[j * self.block_steps + self.skip_steps:(j + 1) * self.block_steps].mean()
-                              for j in range(blocks)]))
+    def blocks(self, steps: int) -> list[slice]:
+        return [slice(j * self.block_steps + self.skip_steps, (j + 1) * self.block_steps)
+                for j in range(steps // self.block_steps)]
 
 
-def mean_metric(rewards: np.ndarray) -> float:
-    return float(np.mean(rewards))
+def control_metrics(errors: Sequence[np.ndarray], metric: ScoredBlocks,
+                    axes: Sequence[str]) -> tuple[float, dict[str, float]]:
+    """RMS of the true tracking error over the scored steps and all axes, and the offset per axis:
+    the mean over blocks (of all episodes) of |mean error in the block|. `errors`: per episode
+    (steps, axes) in physical units."""
+    blocks = [episode[block] for episode in errors for block in metric.blocks(len(episode))]
+    rms = float(np.sqrt(np.mean(np.concatenate(blocks) ** 2)))
+    offsets = np.mean([np.abs(block.mean(axis=0)) for block in blocks], axis=0)
+    return rms, dict(zip(axes, map(float, offsets)))
 
 
 @dataclass
@@ -43,12 +68,15 @@ class TestResult:
     test_case: str
     mean_reward: float                  # the paper's metric on measured signals
     mean_reward_noise_free: float       # the same metric on the true signals: the control error
+    rms_error: float                    # RMS true tracking error y* - y [V or A], scored steps, all axes
+    offset: dict[str, float]            # per axis: mean over blocks of |mean true error| [V or A]
     window_rewards: dict[str, float] = field(default_factory=dict)
     trace: pd.DataFrame | None = None
 
     def summary(self) -> dict[str, Any]:
         out = {"test_case": self.test_case, "mean_reward": self.mean_reward,
-               "mean_reward_noise_free": self.mean_reward_noise_free}
+               "mean_reward_noise_free": self.mean_reward_noise_free, "rms_error": self.rms_error}
+        out.update({f"offset_{axis}": value for axis, value in self.offset.items()})
         out.update({f"window_{name}": value for name, value in self.window_rewards.items()})
         return out
 
@@ -58,15 +86,17 @@ class TestCase:
     """Episodes of a plant env, one per seed, all scored with `metric`.
 
     `make_env()` builds the bare plant env (gamma 0, the test's load/references, fixed length).
-    `windows` name step ranges [start, stop) of the first episode scored separately (load-step
-    and reference-change windows for the qualitative figures).
+    `tracked_axes` names the axes of the env's `info["tracking_error"]` (the benchmark's tracked
+    signals). `windows` name step ranges [start, stop) of the first episode scored separately
+    (load-step and reference-change windows for the qualitative figures).
     """
 
     name: str
     benchmark: str
+    tracked_axes: tuple[str, ...]
     make_env: Callable[[], gym.Env]
     episode_seeds: Sequence[int]
-    metric: Callable[[np.ndarray], float] = mean_metric
+    metric: ScoredBlocks = EpisodeMetric()
     windows: dict[str, tuple[int, int]] = field(default_factory=dict)
     description: str = ""
 
@@ -79,12 +109,12 @@ class TestCase:
         if wrap is not None:
             env = wrap(env)
         reset = getattr(controller, "reset", None)
-        rewards, noise_free, rows = [], [], []
+        rewards, noise_free, errors, rows = [], [], [], []
         for episode, seed in enumerate(self.episode_seeds):
             obs, info = env.reset(seed=int(seed))
             if reset is not None:
                 reset()
-            episode_rewards, episode_noise_free = [], []
+            episode_rewards, episode_noise_free, episode_errors = [], [], []
             done = False
             while not done:
                 action = np.asarray(controller(obs), dtype=float)
@@ -94,16 +124,21 @@ class TestCase:
                 done = terminated or truncated
                 episode_rewards.append(info["reward_task"])
                 episode_noise_free.append(info["reward_noise_free"])
+                episode_errors.append(info["tracking_error"])
                 if trace:
                     rows.append(flatten_signals(info, episode=episode, step=len(episode_rewards), action=action))
             rewards.append(np.array(episode_rewards))
             noise_free.append(np.array(episode_noise_free))
+            errors.append(np.array(episode_errors))
         first = rewards[0]
         windows = {name: float(first[a:b].mean()) for name, (a, b) in self.windows.items()}
+        rms_error, offset = control_metrics(errors, self.metric, self.tracked_axes)
         return TestResult(
             test_case=self.name,
             mean_reward=float(np.mean([self.metric(r) for r in rewards])),
             mean_reward_noise_free=float(np.mean([self.metric(r) for r in noise_free])),
+            rms_error=rms_error,
+            offset=offset,
             window_rewards=windows,
             trace=pd.DataFrame(rows) if trace else None,
         )
@@ -134,35 +169,3 @@ def flatten_signals(info: dict, **extra: Any) -> dict[str, float]:
             row[f"{stem}_{label}"] = float(component)
     return row
 
-
-_REGISTRY: dict[str, dict[str, Callable[..., TestCase]]] = {}
-
-
-def register(benchmark: str, name: str):
-    """Decorator for a test-case factory `f(**options) -> TestCase`."""
-    def decorate(factory):
-        _REGISTRY.setdefault(benchmark, {})[name] = factory
-        return factory
-    return decorate
-
-
-def _load_benchmark(benchmark: str) -> None:
-    if benchmark == "grid":
-        import envs.grid_cases  # noqa: F401  (registers)
-    elif benchmark == "drive":
-        import envs.drive_cases  # noqa: F401  (registers)
-    else:
-        raise InputError(f"unknown benchmark {benchmark!r}; choose one of grid, drive")
-
-
-def test_case_names(benchmark: str) -> list[str]:
-    _load_benchmark(benchmark)
-    return sorted(_REGISTRY[benchmark])
-
-
-def get_test_case(benchmark: str, name: str, **options: Any) -> TestCase:
-    """The test case `name` of `benchmark`; options are the factory's (e.g. episodes=10)."""
-    names = test_case_names(benchmark)
-    if name not in names:
-        raise InputError(f"unknown {benchmark} test case {name!r}; choose one of {', '.join(names)}")
-    return _REGISTRY[benchmark][name](**options)

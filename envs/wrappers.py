@@ -1,9 +1,7 @@
 """Feature and SEC wrappers (SPEC section 1); both are plant-agnostic.
 
-A plant env for these wrappers ends its observation with the tracked outputs y (n_tracked
-values) followed by their references y* (n_tracked values), and reports its gamma = 0 task
-reward in `info["reward_task"]`. It may offer `saturate(u) -> u_applied`, the action the plant
-really applies (the grid clips per phase in abc); otherwise the action box is the limit.
+They wrap any env that follows the plant contract (envs.plant): observation ending with y then
+y*, optional `saturate(u) -> u_applied` (otherwise the action box is the limit).
 
 Agent stacks:  SEC-DDPG  TrackingFeatures(SecWrapper(plant))
                DDPG      TrackingFeatures(plant)
@@ -16,29 +14,23 @@ import gymnasium as gym
 import numpy as np
 
 from envs.errors import InputError
-from envs.frames import clip_unit
-
-
-def check_action(action: np.ndarray, space: gym.spaces.Box, who: str) -> np.ndarray:
-    action = np.asarray(action, dtype=float)
-    if action.shape != space.shape:
-        raise InputError(f"{who} action must have shape {space.shape}, got {action.shape}")
-    if not np.isfinite(action).all():
-        raise InputError(f"{who} action must be finite, got {action}")
-    return action
+from envs.plant import check_action, clip_unit
 
 
 @dataclass(frozen=True)
 class SecConfig:
-    """SEC parameters; the decay starts are fractions of the training budget `total_steps`."""
+    """SEC parameters; the decay starts are fractions of the training budget `total_steps`.
 
-    integrator_gain: float = 0.31          # T_I
-    anti_windup_gain: float = 0.66         # T_AW
-    penalty_p: float = 1.48                # kappa_P
-    penalty_i: float = 1.13                # kappa_I
-    penalty_p_decay_start: float = 0.23    # k_P0 / N
-    penalty_i_decay_start: float = 0.55    # k_I0 / N
-    gamma: float = 0.946                   # discount used in the penalty normalisation (1 - gamma)
+    No defaults: the hyperparameter schema (hpo/schema.py) is their one home.
+    """
+
+    integrator_gain: float                 # T_I
+    anti_windup_gain: float                # T_AW
+    penalty_p: float                       # kappa_P
+    penalty_i: float                       # kappa_I
+    penalty_p_decay_start: float           # k_P0 / N
+    penalty_i_decay_start: float           # k_I0 / N
+    gamma: float                           # discount used in the penalty normalisation (1 - gamma)
     total_steps: int = 0                   # N; 0 means no training schedule: penalties off
 
 
@@ -68,7 +60,7 @@ class SecWrapper(gym.Wrapper):
     `info["action_memory"]` = [u_P, zeta] is what the feature wrapper shows the agent.
     """
 
-    def __init__(self, env: gym.Env, config: SecConfig = SecConfig()):
+    def __init__(self, env: gym.Env, config: SecConfig):
         super().__init__(env)
         inner = env.action_space
         if not isinstance(inner, gym.spaces.Box) or len(inner.shape) != 1:

@@ -23,7 +23,7 @@ from stable_baselines3.sac.policies import SACPolicy
 from stable_baselines3.td3.policies import TD3Policy
 from torch import nn
 
-from envs.factory import make_agent_env
+from envs.agent_env import make_agent_env
 from envs.wrappers import SecConfig
 from hpo.schema import buffer_samples
 

@@ -29,14 +29,13 @@ def pi_baseline_table(out: Path) -> Path:
     import pandas as pd
     from tqdm import tqdm
 
-    from envs.pi import GridCascadePI
-    from envs.testcases import get_test_case
+    from envs.registry import get_benchmark
     from reports.tables import write_table
 
+    grid = get_benchmark("grid")
     rows = []
-    names = ["steady-state", "load-steps", "validation", "hpo"]
-    for name in tqdm(names, desc="grid PI test cases", unit="case"):
-        rows.append(get_test_case("grid", name).run(GridCascadePI()).summary())
+    for name in tqdm(grid.test_case_names(), desc="grid PI test cases", unit="case"):
+        rows.append(grid.test_case(name).run(grid.baseline()).summary())
     table = pd.DataFrame(rows).set_index("test_case")
     print(table.to_string(float_format=lambda v: f"{v:.5f}"))
     return write_table(table, out / "grid_pi_baseline")[1]
@@ -60,8 +59,7 @@ def run_study(out: Path) -> str:
 def train_best(out: Path, url: str) -> Path:
     import pandas as pd
 
-    from envs.pi import GridCascadePI
-    from envs.testcases import get_test_case
+    from envs.registry import get_benchmark
     from hpo import studies
     from hpo.evaluation import evaluate_model
     from hpo.schema import read_run_file
@@ -73,9 +71,10 @@ def train_best(out: Path, url: str) -> Path:
     run_dir = out / "best_agent"
     result = train(spec.config, benchmark=spec.benchmark, method=spec.method, algo=spec.algo, seed=0,
                    steps=spec.steps, out_dir=run_dir, resume=True)
-    case = get_test_case("grid", "steady-state")
+    grid = get_benchmark("grid")
+    case = grid.test_case("steady-state")
     rows = {f"{spec.method} (best demo trial, N = {spec.steps})": evaluate_model(result.model, read_run_record(run_dir), case),
-            "PI (authors' gains)": case.run(GridCascadePI())}
+            "PI (authors' gains)": case.run(grid.baseline())}
     table = pd.DataFrame({label: r.summary() for label, r in rows.items()}).T.drop(columns="test_case")
     print(table.to_string(float_format=lambda v: f"{v:.5f}"))
     return write_table(table, out / "grid_steady_state_agent_vs_pi")[1]

@@ -1,4 +1,4 @@
-"""Trained agents on the benchmarks' test cases (envs.testcases), deterministic policy.
+"""Trained agents on the benchmarks' test cases (envs.registry), deterministic policy.
 
 `AgentController` adapts an SB3 model to the test-case controller interface: it wraps the test
 case's plant env in the agent's own stack (SEC with the trained T_I, T_AW and no penalties, then
@@ -15,8 +15,9 @@ import numpy as np
 import torch
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
-from envs.factory import wrap_for_agent
-from envs.testcases import TestCase, TestResult, get_test_case
+from envs.agent_env import wrap_for_agent
+from envs.registry import get_test_case
+from envs.testcases import TestCase, TestResult
 from hpo import agents
 from hpo.training import read_run_record
 

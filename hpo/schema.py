@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any, Callable, Literal
 
 from envs.errors import InputError
-from envs.factory import BENCHMARKS
+from envs.registry import benchmark_names
 
 METHODS = ("sec-ddpg", "ddpg")
 ALGOS = ("ddpg", "td3", "sac")
@@ -203,7 +203,7 @@ def validate(config: dict[str, Any], method: str, algo: str = "ddpg") -> dict[st
 
 def paper_config(benchmark: str, method: str, algo: str = "ddpg") -> dict[str, Any]:
     """The paper's best configuration. It was tuned on the grid and used unchanged on the drive."""
-    check_choice("benchmark", benchmark, BENCHMARKS)
+    check_choice("benchmark", benchmark, benchmark_names())
     return validate({}, method, algo)
 
 
@@ -298,7 +298,7 @@ class RunSpec:
     config: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
-        check_choice("benchmark", self.benchmark, BENCHMARKS)
+        check_choice("benchmark", self.benchmark, benchmark_names())
         check_choice("method", self.method, METHODS)
         check_choice("algo", self.algo, ALGOS)
         steps = parse_number("steps", self.steps)

@@ -14,12 +14,12 @@ A study definition file (every key but benchmark, method and, for agents, budget
     seed: 0                  # sampler and trial seeds derive from it
     search: all              # agents: all (the paper's table, hpo.schema) or a list of fields;
                              # pi: {gain: {low: .., high: .., log: false}} per searched gain
-    fixed: {}                # fields held at a value (schema fields / envs.pi.GridPIGains fields)
+    fixed: {}                # fields held at a value (schema fields / envs.grid.pi.GridPIGains fields)
     sampler: {name: tpe, startup_trials: 10}          # tpe | random | cmaes | gp
     pruner: {name: none}     # none | median (startup_trials, warmup_evaluations)
                              #   | successive_halving (min_evaluations, reduction_factor)
     objective:
-      test_case: hpo         # a test case of the benchmark (envs.testcases), SPEC section 5
+      test_case: hpo         # a test case of the benchmark (envs.registry), SPEC section 5
       options: {}            # its options, e.g. {episodes: 10, episode_steps: 1000}
       seeds_per_trial: 1     # agents: seeds trained per trial, aggregated
       aggregate: mean        # mean | median over the seeds
@@ -51,7 +51,7 @@ import yaml
 from optuna.trial import FrozenTrial, TrialState
 
 from envs.errors import InputError
-from envs.factory import BENCHMARKS
+from envs.registry import benchmark_names
 from hpo import lease, schema, storage
 from hpo import workers as worker_pool
 
@@ -171,7 +171,7 @@ def parse_definition(data: Any) -> StudyDefinition:
     for key in ("benchmark", "method"):
         if key not in data:
             raise InputError(f"missing field {key!r}")
-    benchmark = schema.check_choice("benchmark", data["benchmark"], BENCHMARKS)
+    benchmark = schema.check_choice("benchmark", data["benchmark"], benchmark_names())
     method = schema.check_choice("method", data["method"], METHODS)
     values: dict[str, Any] = {"benchmark": benchmark, "method": method}
     if method == "pi":
@@ -218,7 +218,7 @@ def _parse_agent(data: dict[str, Any], method: str) -> dict[str, Any]:
 
 
 def _parse_pi(data: dict[str, Any], benchmark: str) -> dict[str, Any]:
-    from envs.pi import GridPIGains
+    from envs.grid.pi import GridPIGains
 
     if benchmark != "grid":
         raise InputError("method pi: only the grid's cascade PI is tuned by a study (the drive's PI "
@@ -285,7 +285,7 @@ def _parse_pruner(data: Any, method: str) -> PrunerSpec:
 
 
 def _parse_objective(data: Any, benchmark: str, method: str) -> ObjectiveSpec:
-    from envs.testcases import get_test_case
+    from envs.registry import get_test_case
 
     data = _mapping("objective", data)
     _check_keys(data, ObjectiveSpec, "objective.")
@@ -425,13 +425,13 @@ class PIObjective:
     """The grid cascade PI with the trial's gains on the objective test case: no training."""
 
     def __init__(self, definition: StudyDefinition):
-        from envs.testcases import get_test_case
+        from envs.registry import get_test_case
         self.definition = definition
         self.test_case = get_test_case(definition.benchmark, definition.objective.test_case,
                                        **definition.objective.options)
 
     def __call__(self, trial: optuna.Trial) -> float:
-        from envs.pi import GridCascadePI, GridPIGains
+        from envs.grid.pi import GridCascadePI, GridPIGains
 
         gains = {name: trial.suggest_float(name, r.low, r.high, log=r.log)
                  for name, r in self.definition.search.items()}
@@ -452,7 +452,7 @@ class AgentObjective:
     """
 
     def __init__(self, definition: StudyDefinition):
-        from envs.testcases import get_test_case
+        from envs.registry import get_test_case
         self.definition = definition
         self.test_case = get_test_case(definition.benchmark, definition.objective.test_case,
                                        **definition.objective.options)
@@ -515,7 +515,7 @@ def make_objective(definition: StudyDefinition) -> Callable[[optuna.Trial], floa
 def paper_params(definition: StudyDefinition) -> dict[str, Any]:
     """The paper's best configuration (the authors' PI gains) as the study's trial params."""
     if not definition.is_agent:
-        from envs.pi import GridPIGains
+        from envs.grid.pi import GridPIGains
         params = {name: getattr(GridPIGains(), name) for name in definition.searched}
         for name, value in params.items():
             r = definition.search[name]

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 
 from envs.errors import InputError
-from envs.factory import BENCHMARKS
+from envs.registry import benchmark_names
 from hpo.schema import ALGOS, METHODS, PAPER_STEPS, help_table
 
 
@@ -18,7 +18,7 @@ def register(subparsers) -> None:
         epilog="hyperparameters (--set NAME=VALUE; step-valued ones are fractions of the budget N):\n"
                + help_table(),
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--benchmark", choices=BENCHMARKS, help="benchmark (default: the file's, else grid)")
+    parser.add_argument("--benchmark", choices=benchmark_names(), help="benchmark (default: the file's, else grid)")
     parser.add_argument("--config", default="paper", metavar="paper|FILE",
                         help="'paper' or a run file (YAML) (default: paper)")
     parser.add_argument("--method", choices=METHODS, help="default: the file's, else sec-ddpg")

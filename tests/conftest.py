@@ -13,3 +13,19 @@ def shared_data_dir():
     if not os.path.isdir(SHARED_DATA):
         pytest.skip("../shared/data is not beside this checkout")
     return SHARED_DATA
+
+
+@pytest.fixture
+def sec_config():
+    """make(**overrides) -> SecConfig with the schema's paper values (the schema holds the defaults)."""
+    import dataclasses
+
+    from envs.wrappers import SecConfig
+    from hpo.schema import paper_config
+
+    paper = paper_config("grid", "sec-ddpg")
+
+    def make(**overrides):
+        values = {f.name: paper[f.name] for f in dataclasses.fields(SecConfig) if f.name in paper}
+        return SecConfig(**{**values, **overrides})
+    return make

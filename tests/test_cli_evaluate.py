@@ -3,6 +3,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -25,6 +26,12 @@ def test_evaluate_json_and_trace(tmp_path, capsys):
     # the trace is the run: its rewards give the same metric
     blocks = frame["reward_task"].to_numpy().reshape(20, 500)[:, 100:].mean(axis=1).mean()
     assert blocks == pytest.approx(result["mean_reward"])
+    # control metrics over the same scored steps, from the true voltages [V] in the trace
+    error = (frame[["v_ref_d", "v_ref_q", "v_ref_0"]].to_numpy()
+             - frame[["v_d", "v_q", "v_0"]].to_numpy()).reshape(20, 500, 3)[:, 100:]
+    assert result["rms_error"] == pytest.approx(np.sqrt(np.mean(error**2)))
+    for j, axis in enumerate(["v_d", "v_q", "v_0"]):
+        assert result[f"offset_{axis}"] == pytest.approx(np.abs(error[:, :, j].mean(axis=1)).mean())
 
 
 def test_user_load_profile_runs_like_validation(tmp_path, capsys):

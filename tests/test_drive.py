@@ -5,14 +5,13 @@ import numpy as np
 import pytest
 from stable_baselines3.common.env_checker import check_env
 
-from envs.drive import DriveEnv, DriveParams
-from envs.drive_cases import (BLOCK_STEPS, REFERENCE_CHANGE_WINDOWS, draw_references, feasible_reference_density,
+from envs.agent_env import make_agent_env, wrap_for_agent
+from envs.drive.cases import (BLOCK_STEPS, REFERENCE_CHANGE_WINDOWS, draw_references, feasible_reference_density,
                               stored_references)
-from envs.drive_pi import DrivePI
+from envs.drive.env import DriveEnv, DriveParams
+from envs.drive.pi import DrivePI
 from envs.errors import InputError
-from envs.factory import make_agent_env, wrap_for_agent
-from envs.testcases import get_test_case
-from envs.wrappers import SecConfig
+from envs.registry import get_test_case
 from hpo.cli import main
 
 P = DriveParams()
@@ -108,8 +107,8 @@ def test_random_references_redrawn_per_episode_and_seeded():
 
 
 @pytest.mark.parametrize("xi", [0, 5])
-def test_sec_and_ddpg_stacks_on_the_drive(xi):
-    sec = make_agent_env("drive", episode_steps=50, past_measurements=xi, sec=SecConfig(), reward_gamma=0.9)
+def test_sec_and_ddpg_stacks_on_the_drive(xi, sec_config):
+    sec = make_agent_env("drive", episode_steps=50, past_measurements=xi, sec=sec_config(), reward_gamma=0.9)
     assert sec.action_space.shape == (4,) and sec.unwrapped.action_space.shape == (2,)
     assert sec.observation_space.shape == (10 + 2 * xi,)
     obs, _ = sec.reset(seed=0)
@@ -127,9 +126,9 @@ def test_sec_and_ddpg_stacks_on_the_drive(xi):
     assert ddpg.action_space.shape == (2,) and ddpg.observation_space.shape == (8 + 2 * xi,)
 
 
-def test_sb3_env_checker_passes():
+def test_sb3_env_checker_passes(sec_config):
     check_env(DriveEnv(episode_steps=20), warn=False)
-    check_env(wrap_for_agent(DriveEnv(episode_steps=20), past_measurements=5, sec=SecConfig()), warn=False)
+    check_env(wrap_for_agent(DriveEnv(episode_steps=20), past_measurements=5, sec=sec_config()), warn=False)
 
 
 def test_stored_reference_set_is_the_papers_feasible_design():
@@ -209,6 +208,16 @@ def test_trace_scores_each_step_against_its_reference(pi_reference_changes):
     np.testing.assert_allclose(trace["reward_task"], -0.5 * np.sqrt(error).sum(axis=1), atol=1e-7)
 
 
+def test_control_metrics_match_the_trace(pi_reference_changes):
+    """Every step is scored here (one block = the episode): RMS and offset of i* - i [A] from the trace."""
+    trace, result = pi_reference_changes.trace, pi_reference_changes
+    error = trace[["i_ref_d", "i_ref_q"]].to_numpy() - trace[["i_d", "i_q"]].to_numpy()
+    assert result.rms_error == pytest.approx(np.sqrt(np.mean(error**2)))
+    assert result.offset == pytest.approx({"i_d": abs(error[:, 0].mean()), "i_q": abs(error[:, 1].mean())})
+    # no measurement noise on the drive: the noise-free reward is the task reward
+    np.testing.assert_array_equal(trace["reward_noise_free"], trace["reward_task"])
+
+
 def test_cli_drive_json(capsys):
     assert main(["evaluate", "--env", "drive", "--controller", "pi", "--testcase", "steady-state", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
@@ -246,9 +255,6 @@ def test_cli_unknown_drive_test_case_is_one_line_and_exit_2(capsys):
 
 
 def test_drive_hpo_set_is_seeded_and_separate_from_the_test_references():
-    from envs.drive_pi import DrivePI
-    from envs.testcases import get_test_case
-
     case = get_test_case("drive", "hpo", episodes=3, episode_steps=300)
     first, second = case.run(DrivePI(), trace=True), case.run(DrivePI(), trace=True)
     assert first.mean_reward == second.mean_reward

@@ -6,14 +6,15 @@ import numpy as np
 import pytest
 from stable_baselines3.common.env_checker import check_env
 
+from envs.agent_env import make_agent_env
 from envs.errors import InputError
-from envs.factory import make_agent_env
-from envs.frames import abc_to_dq0, dq0_to_abc
-from envs.grid import GridEnv, GridParams
-from envs.load import ConstantLoad
-from envs.pi import GridCascadePI
-from envs.testcases import get_test_case
-from envs.wrappers import SecConfig, SecWrapper, TrackingFeatures, penalty_scale
+from envs.grid.env import GridEnv
+from envs.grid.frames import abc_to_dq0, dq0_to_abc
+from envs.grid.load import ConstantLoad
+from envs.grid.pi import GridCascadePI
+from envs.grid.plant import GridParams
+from envs.registry import get_test_case
+from envs.wrappers import SecWrapper, TrackingFeatures, penalty_scale
 
 P = GridParams()
 
@@ -31,6 +32,30 @@ def test_dead_time_delays_every_action_by_one_step():
     # the first action, transformed with the reset angle 0, is applied during the second step
     np.testing.assert_allclose(info["m_abc"], dq0_to_abc(np.array([0.5, 0.0, 0.0]), 0.0))
     assert np.abs(info["v_dq0"]).max() > 1.0
+
+
+@pytest.mark.parametrize("u", [[1.5, 0.0, 0.0], [0.3, -0.2, 0.1], [0.9, 0.9, 0.0], [-1.2, 0.4, 0.3]])
+def test_the_plant_clips_the_action_only_per_phase_in_abc(u):
+    """The authors' plant clips in abc only: a dq0 action outside the unit box whose abc image is
+    inside reaches the plant unchanged (SEC's anti-windup assumes this limit, `saturate`)."""
+    env = quiet_env()
+    env.reset(seed=0)
+    for _ in range(7):                                   # some angle other than 0
+        env.step(np.zeros(3))
+    theta = env.theta_rad
+    expected = np.clip(dq0_to_abc(np.array(u), theta), -1.0, 1.0)
+    np.testing.assert_allclose(env.saturate(np.array(u)), abc_to_dq0(expected, theta), atol=1e-12)
+    env.step(np.array(u))
+    _, _, _, _, info = env.step(np.zeros(3))             # dead time: applied one step later
+    np.testing.assert_allclose(info["m_abc"], expected, atol=1e-12)
+
+
+def test_a_d_action_of_1_5_reaches_the_plant_as_the_abc_clip():
+    env = quiet_env()
+    env.reset(seed=0)
+    env.step(np.array([1.5, 0.0, 0.0]))                  # angle 0: abc = [1.5, -0.75, -0.75]
+    _, _, _, _, info = env.step(np.zeros(3))
+    np.testing.assert_allclose(info["m_abc"], [1.0, -0.75, -0.75], atol=1e-12)
 
 
 def test_observation_uses_angle_of_steps_done_and_rewards_match_formula():
@@ -75,12 +100,12 @@ def test_truncation_and_random_initial_state():
 @pytest.mark.parametrize("action, message", [
     (np.zeros(2), "shape"), (np.array([0.0, np.nan, 0.0]), "finite"), (np.zeros((3, 1)), "shape"),
 ])
-def test_env_rejects_bad_actions(action, message):
+def test_env_rejects_bad_actions(action, message, sec_config):
     env = GridEnv()
     env.reset(seed=0)
     with pytest.raises(InputError, match=message):
         env.step(action)
-    sec = make_agent_env("grid", episode_steps=10, past_measurements=2, sec=SecConfig(), reward_gamma=0.9)
+    sec = make_agent_env("grid", episode_steps=10, past_measurements=2, sec=sec_config(), reward_gamma=0.9)
     sec.reset(seed=0)
     with pytest.raises(InputError):
         sec.step(np.full(6, np.nan) if message == "finite" else np.zeros(4))
@@ -106,8 +131,8 @@ class LinearPlant(gym.Env):
         return obs, -1.0, False, False, {"reward_task": -1.0, "reward_noise_free": -1.0}
 
 
-def test_sec_integrator_and_anti_windup_by_hand():
-    config = SecConfig(integrator_gain=0.5, anti_windup_gain=0.25, penalty_p=0.0, penalty_i=0.0)
+def test_sec_integrator_and_anti_windup_by_hand(sec_config):
+    config = sec_config(integrator_gain=0.5, anti_windup_gain=0.25, penalty_p=0.0, penalty_i=0.0)
     env = SecWrapper(LinearPlant(), config)
     env.reset(seed=0)
     _, _, _, _, info = env.step(np.array([0.1, -0.2, 0.4, 0.2]))
@@ -123,8 +148,8 @@ def test_sec_integrator_and_anti_windup_by_hand():
     np.testing.assert_array_equal(env.zeta, [0.0, 0.0])
 
 
-def test_sec_anti_windup_uses_the_abc_clip_on_the_grid():
-    config = SecConfig(integrator_gain=1.0, anti_windup_gain=0.5)
+def test_sec_anti_windup_uses_the_abc_clip_on_the_grid(sec_config):
+    config = sec_config(integrator_gain=1.0, anti_windup_gain=0.5)
     env = SecWrapper(quiet_env(), config)
     env.reset(seed=0)
     env.step(np.array([0.0, 0.0, 0.0, 0.5, 0.0, 0.0]))   # zeta_d = 0.5; abc max 0.5: no clip
@@ -138,15 +163,15 @@ def test_sec_anti_windup_uses_the_abc_clip_on_the_grid():
     np.testing.assert_allclose(env.zeta, np.array([0.5, 0, 0]) + 0.5 * (clipped - u), atol=1e-12)
 
 
-def test_penalty_schedule_and_combined_reward():
+def test_penalty_schedule_and_combined_reward(sec_config):
     assert penalty_scale(1.5, 0.2, 1000, 0) == 1.5
     assert penalty_scale(1.5, 0.2, 1000, 200) == 1.5
     assert penalty_scale(1.5, 0.2, 1000, 600) == pytest.approx(0.75)
     assert penalty_scale(1.5, 0.2, 1000, 1000) == 0.0
     assert penalty_scale(1.5, 0.2, 1000, 5000) == 0.0
     assert penalty_scale(1.5, 0.2, 0, 10) == 0.0          # no schedule outside training
-    config = SecConfig(penalty_p=1.0, penalty_i=2.0, penalty_p_decay_start=0.5, penalty_i_decay_start=0.0,
-                       gamma=0.9, total_steps=100)
+    config = sec_config(penalty_p=1.0, penalty_i=2.0, penalty_p_decay_start=0.5, penalty_i_decay_start=0.0,
+                        gamma=0.9, total_steps=100)
     env = SecWrapper(LinearPlant(), config)
     env.reset(seed=0)
     env.set_training_step(75)
@@ -160,8 +185,8 @@ def test_penalty_schedule_and_combined_reward():
     assert env.training_step == 76
 
 
-def test_feature_layout_sec_and_plain():
-    sec = make_agent_env("grid", episode_steps=50, past_measurements=5, sec=SecConfig(), reward_gamma=0.9)
+def test_feature_layout_sec_and_plain(sec_config):
+    sec = make_agent_env("grid", episode_steps=50, past_measurements=5, sec=sec_config(), reward_gamma=0.9)
     plain = make_agent_env("grid", episode_steps=50, past_measurements=5, sec=None, reward_gamma=0.9)
     assert sec.observation_space.shape == (33,) and sec.action_space.shape == (6,)
     assert plain.observation_space.shape == (30,) and plain.action_space.shape == (3,)
@@ -184,9 +209,10 @@ def test_feature_layout_sec_and_plain():
     np.testing.assert_allclose(obs[12:15], [0.4, -1.0, 0.0])     # previous (clipped) action
 
 
-@pytest.mark.parametrize("sec", [SecConfig(total_steps=1000), None])
-def test_agent_envs_pass_sb3_env_checker(sec):
-    env = make_agent_env("grid", episode_steps=100, past_measurements=5, sec=sec, reward_gamma=0.95)
+@pytest.mark.parametrize("sec", [True, False])
+def test_agent_envs_pass_sb3_env_checker(sec, sec_config):
+    env = make_agent_env("grid", episode_steps=100, past_measurements=5,
+                         sec=sec_config(total_steps=1000) if sec else None, reward_gamma=0.95)
     check_env(env, warn=False)
 
 

@@ -8,8 +8,8 @@ from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
 from envs.errors import InputError
-from envs.frames import abc_to_dq0, dq0_to_abc, park_matrices
-from envs.grid import GridParams, GridPlant, _zoh_coefficients, zoh_discretise
+from envs.grid.frames import abc_to_dq0, dq0_to_abc, park_matrices
+from envs.grid.plant import GridParams, GridPlant, _zoh_coefficients, zoh_discretise
 
 P = GridParams()
 

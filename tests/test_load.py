@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from envs.errors import InputError
-from envs.load import LoadProcess, LoadProcessParams, ProfileLoad, package_data, read_load_profile
+from envs.data import package_data
+from envs.grid.load import LoadProcess, LoadProcessParams, ProfileLoad, read_load_profile
 
 
 def test_load_process_is_reproducible_and_bounded():

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from envs.errors import InputError
-from envs.testcases import get_test_case
+from envs.registry import get_test_case
 from hpo import agents, schema
 from hpo.cli import main
 from hpo.evaluation import evaluate_agent, evaluate_model, load_agent

@@ -4,9 +4,12 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from envs.grid import GridEnv
-from envs.load import LoadProcess, ProfileLoad, package_data, read_load_profile
-from envs.testcases import BlockMetric, TestCase, register
+from envs.data import package_data
+from envs.grid.env import GridEnv
+from envs.grid.load import LoadProcess, ProfileLoad, read_load_profile
+from envs.testcases import BlockMetric, TestCase
+
+TRACKED_AXES = ("v_d", "v_q", "v_0")
 
 STEADY_STATE_SEED = 20_001
 LOAD_STEPS_SEED = 20_002
@@ -32,37 +35,32 @@ def steady_state_loads() -> np.ndarray:
     return pd.read_csv(package_data("grid_steady_state_loads.csv"))["r_load_ohm"].to_numpy(dtype=float)
 
 
-@register("grid", "steady-state")
 def steady_state() -> TestCase:
     loads = np.repeat(steady_state_loads(), STEADY_STATE_BLOCK_STEPS)
-    return TestCase("steady-state", "grid", lambda: profile_env(loads), [STEADY_STATE_SEED],
+    return TestCase("steady-state", "grid", TRACKED_AXES, lambda: profile_env(loads), [STEADY_STATE_SEED],
                     metric=BlockMetric(STEADY_STATE_BLOCK_STEPS, STEADY_STATE_SKIP_STEPS),
                     description="20 DESSCA loads x 500 steps, one episode from zero, skip 100 per block")
 
 
-@register("grid", "load-steps")
 def load_steps() -> TestCase:
     loads = read_load_profile(package_data("grid_load_steps_1s.csv"))
-    return TestCase("load-steps", "grid", lambda: profile_env(loads), [LOAD_STEPS_SEED],
+    return TestCase("load-steps", "grid", TRACKED_AXES, lambda: profile_env(loads), [LOAD_STEPS_SEED],
                     windows=LOAD_STEP_WINDOWS, description="1 s load-step profile, one episode from zero")
 
 
-@register("grid", "validation")
 def validation(steps: int = 100_000) -> TestCase:
     loads = LoadProcess().sample_profile(steps, seed=VALIDATION_SEED)
-    return TestCase("validation", "grid", lambda: profile_env(loads), [VALIDATION_SEED],
+    return TestCase("validation", "grid", TRACKED_AXES, lambda: profile_env(loads), [VALIDATION_SEED],
                     description=f"{steps / 1e4:g} s of the random load process, no resets, from zero")
 
 
-@register("grid", "hpo")
 def hpo_objective(episodes: int = 100, episode_steps: int = 1000) -> TestCase:
-    return TestCase("hpo", "grid", lambda: GridEnv(episode_steps=episode_steps, random_initial_state=True),
+    return TestCase("hpo", "grid", TRACKED_AXES, lambda: GridEnv(episode_steps=episode_steps, random_initial_state=True),
                     [HPO_SEED + j for j in range(episodes)],
                     description=f"{episodes} episodes x {episode_steps} steps of the random load process, random initial state")
 
 
-@register("grid", "profile")
 def user_profile(path: str) -> TestCase:
     loads = read_load_profile(path)
-    return TestCase("profile", "grid", lambda: profile_env(loads), [LOAD_STEPS_SEED],
+    return TestCase("profile", "grid", TRACKED_AXES, lambda: profile_env(loads), [LOAD_STEPS_SEED],
                     description=f"user load profile {path}, one episode from zero")

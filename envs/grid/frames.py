@@ -29,11 +29,6 @@ def park_matrices(theta_rad: float | np.ndarray) -> tuple[np.ndarray, np.ndarray
     return park, inverse
 
 
-def clip_unit(x: np.ndarray) -> np.ndarray:
-    """Saturate to [-1, 1] (two ufuncs: np.clip's Python layer costs more than the work here)."""
-    return np.minimum(np.maximum(x, -1.0), 1.0)
-
-
 def abc_to_dq0(x_abc: np.ndarray, theta_rad: float | np.ndarray) -> np.ndarray:
     """Park transform of phase quantities (last axis a, b, c) to d, q, 0."""
     park, _ = park_matrices(theta_rad)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from envs.drive import DriveParams
+from envs.drive.env import DriveParams
 from envs.pi import PIAxes
 
 

@@ -137,7 +137,3 @@ def read_load_profile(path: str | Path) -> np.ndarray:
     check_resistances(values, f"load profile {path}")
     return values
 
-
-def package_data(name: str) -> Path:
-    """Path of a CSV shipped with the package (copies of the shared data, see tests)."""
-    return Path(__file__).resolve().parent / "data" / name

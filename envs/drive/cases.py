@@ -15,10 +15,12 @@ from typing import Iterator
 import numpy as np
 import pandas as pd
 
-from envs.drive import DriveEnv, check_references
+from envs.data import package_data
+from envs.drive.env import DriveEnv, check_references
 from envs.errors import InputError
-from envs.load import package_data
-from envs.testcases import BlockMetric, TestCase, register
+from envs.testcases import BlockMetric, TestCase
+
+TRACKED_AXES = ("i_d", "i_q")
 
 TEST_SEED = 30_001           # the episodes are deterministic; the seed only keeps the interface uniform
 HPO_SEED = 30_100            # episode j of the HPO objective set uses HPO_SEED + j
@@ -114,30 +116,26 @@ def reference_test_env(references: np.ndarray) -> DriveEnv:
 
 def _test_case(name: str, description: str, **scoring) -> TestCase:
     references = stored_references()
-    return TestCase(name, "drive", lambda: reference_test_env(references), [TEST_SEED],
+    return TestCase(name, "drive", TRACKED_AXES, lambda: reference_test_env(references), [TEST_SEED],
                     description=description, **scoring)
 
 
-@register("drive", "references")
 def references_test() -> TestCase:
     return _test_case("references", "20 DESSCA references x 500 steps, one episode from zero, every step scored")
 
 
-@register("drive", "steady-state")
 def steady_state() -> TestCase:
     return _test_case("steady-state", "20 DESSCA references x 500 steps, one episode from zero, skip 200 per block",
                       metric=BlockMetric(BLOCK_STEPS, STEADY_STATE_SKIP_STEPS))
 
 
-@register("drive", "reference-changes")
 def reference_changes() -> TestCase:
     return _test_case("reference-changes", "the 20-reference episode with three reference-change windows",
                       windows=REFERENCE_CHANGE_WINDOWS)
 
 
-@register("drive", "hpo")
 def hpo_objective(episodes: int = 20, episode_steps: int = 1000) -> TestCase:
-    return TestCase("hpo", "drive",
+    return TestCase("hpo", "drive", TRACKED_AXES,
                     lambda: DriveEnv(episode_steps=episode_steps, random_references=True, observation_dtype=np.float64),
                     [HPO_SEED + j for j in range(episodes)],
                     description=f"{episodes} episodes x {episode_steps} steps, one random reference each "

@@ -21,8 +21,7 @@ from gym_electric_motor.physical_systems import (ConstantSpeedLoad, ContB6Bridge
 from gym_electric_motor.random_component import RandomComponent
 
 from envs.errors import InputError
-from envs.frames import clip_unit
-from envs.wrappers import check_action
+from envs.plant import check_action, clip_unit
 
 Solver = Literal["dopri5", "euler"]
 # dopri5 (GEM's scipy default) by measurement on the 10 000-step PI test: within 2e-9 A of a
@@ -191,7 +190,8 @@ class DriveEnv(gym.Env):
     (1 = u_supply / 2), clipped to the box, applied one step later (dead time; zeros first;
     GEM's converter further clips each phase to +-u_supply / 2). Reward: `current_tracking_reward` with
     discount `reward_gamma`; no measurement noise, so `info["reward_noise_free"]` equals
-    `info["reward_task"]`. Episodes end by truncation after `episode_steps`.
+    `info["reward_task"]`. `info["tracking_error"]` is i*_dq - i_dq [A]. Episodes end by
+    truncation after `episode_steps`.
 
     References: `random_references=True` draws one per episode at reset (training); otherwise
     `references` ((n, 2), normalised) are played in one episode, each for `block_steps` steps.
@@ -238,12 +238,14 @@ class DriveEnv(gym.Env):
         (state, next_reference), reward_task, _, _, _ = self.gem_env.step(action)
         i_lim = self.params.i_lim
         i_dq = state[self._i_idx]
+        i_ref_dq = self.references.reference_at(self.steps) * i_lim  # the reference this step is scored against
         info = {
             "i_dq": i_dq * i_lim,
-            "i_ref_dq": self.references.reference_at(self.steps) * i_lim,  # the reference this step is scored against
+            "i_ref_dq": i_ref_dq,
             "u_dq": state[self._u_idx] * self._limits[self._u_idx],        # applied (dead-time delayed) voltage [V]
             "reward_task": reward_task,
-            "reward_noise_free": reward_task,
+            "reward_noise_free": reward_task,  # no measurement noise on the drive: kept for the plant contract
+            "tracking_error": i_ref_dq - i_dq * i_lim,
         }
         self.steps += 1
         obs = np.concatenate([i_dq, next_reference]).astype(self.observation_dtype)

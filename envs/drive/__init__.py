@@ -1,0 +1,1 @@
+"""Drive benchmark: PMSM current control on gym-electric-motor (SPEC section 3)."""

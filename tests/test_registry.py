@@ -1,0 +1,97 @@
+"""The benchmark registry: a third benchmark is its own object plus one registry entry; the CLI
+lists and runs it. Listing the benchmarks imports no simulator."""
+import json
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from envs import registry, testcases
+from envs.benchmark import Benchmark, Signal
+from envs.errors import InputError
+from envs.plant import check_action, clip_unit
+from hpo.cli import main
+
+REFERENCE = 0.5
+
+
+class LagPlant(gym.Env):
+    """First-order lag y+ = (y + u) / 2 towards a constant reference, following the plant contract."""
+
+    n_tracked = 1
+
+    def __init__(self, episode_steps: int = 20, reward_gamma: float = 0.0):
+        self.episode_steps, self.reward_gamma = episode_steps, reward_gamma
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.y, self.steps = 0.0, 0
+        return np.array([self.y, REFERENCE], np.float32), {}
+
+    def step(self, action):
+        u = clip_unit(check_action(action, self.action_space, "LagPlant"))[0]
+        self.y = (self.y + u) / 2.0
+        self.steps += 1
+        error = REFERENCE - self.y
+        info = {"reward_task": -abs(error), "reward_noise_free": -abs(error), "tracking_error": np.array([error])}
+        return (np.array([self.y, REFERENCE], np.float32), -abs(error) * (1 - self.reward_gamma), False,
+                self.steps >= self.episode_steps, info)
+
+
+def hold_case() -> testcases.TestCase:
+    return testcases.TestCase("hold", "lag", ("y",), lambda: LagPlant(episode_steps=20), [0])
+
+
+class LagBenchmark(Benchmark):
+    name = "lag"
+    description = "a first-order lag (test only)"
+    tracked_signals = (Signal("y", "y_ref", "V"),)
+    test_cases = {"hold": hold_case}
+
+    def make_plant_env(self, *, episode_steps, reward_gamma=0.0, training=True, **plant_kwargs):
+        return LagPlant(episode_steps, reward_gamma)
+
+    def make_baseline(self, gains=None):
+        return lambda obs: np.array([REFERENCE])   # the steady-state input of the lag
+
+
+@pytest.fixture
+def lag_registered(monkeypatch):
+    monkeypatch.setitem(registry._BENCHMARKS, "lag", LagBenchmark())
+
+
+def test_a_third_benchmark_is_listed_and_run_by_evaluate(lag_registered, capsys):
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--help"])
+    help_text = capsys.readouterr().out
+    assert "{grid,drive,lag}" in help_text and "lag: hold" in help_text
+    assert main(["evaluate", "--benchmark", "lag", "--testcase", "hold", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    # constant u = 1/2 from y = 0: y_k = (1 - 2^-k)/2, so the error after step k is 2^-(k+1)
+    errors = 0.5 ** (np.arange(1, 21) + 1)
+    assert result["mean_reward"] == pytest.approx(-errors.mean())
+    assert result["rms_error"] == pytest.approx(np.sqrt(np.mean(errors**2)))
+    assert result["offset_y"] == pytest.approx(errors.mean())
+
+
+def test_unknown_benchmark_and_bad_test_case_options_are_input_errors(capsys):
+    with pytest.raises(InputError, match="unknown benchmark 'nope'; choose one of grid, drive"):
+        registry.get_benchmark("nope")
+    with pytest.raises(InputError, match="grid test case 'hpo'.*episodez"):
+        registry.get_test_case("grid", "hpo", episodez=3)
+    with pytest.raises(InputError, match="unknown grid test case 'profil'"):
+        registry.get_test_case("grid", "profil", path="x.csv")
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--benchmark", "lag"])
+    assert "invalid choice: 'lag'" in capsys.readouterr().err
+
+
+def test_listing_benchmarks_and_their_test_cases_imports_no_simulator():
+    code = ("import sys; from hpo.cli import build_parser; build_parser(); "
+            "print(sorted(m for m in ('gym_electric_motor', 'torch', 'envs.drive.env', 'envs.grid.env') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
