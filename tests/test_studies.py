@@ -9,6 +9,7 @@ import sqlite3
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import optuna
@@ -132,7 +133,8 @@ def test_kill_9_a_worker_then_resume(tmp_path):
     retries = [t for t in trials if lease.retried_from(t) == victim.number]
     assert len(retries) == 1 and retries[0].state == TrialState.COMPLETE
     # optuna's own reading of its retry attributes works on our retries
-    with pytest.warns(optuna.exceptions.ExperimentalWarning):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         assert optuna.storages.RetryHeartbeatStaleTrialCallback.retried_trial_number(retries[0]) == victim.number
     assert retries[0].params == victim.params
     assert retries[0].user_attrs["seed"] == victim.user_attrs["seed"]

@@ -21,17 +21,17 @@ class GainRange:
     log: bool = False
 
 
-def _gains_type(benchmark: str):
-    from envs.pi import GridPIGains
-    if benchmark != "grid":
-        raise InputError(f"method pi: the {benchmark} benchmark's baseline has no tunable gains (the drive's PI "
-                         "follows the symmetrical optimum)")
-    return GridPIGains
+def _gains_type(benchmark: str) -> type:
+    from envs.registry import get_benchmark
+    gains = get_benchmark(benchmark).baseline_gains
+    if gains is None:
+        raise InputError(f"method pi: the {benchmark} benchmark's baseline has no tunable gains")
+    return gains
 
 
 def _make_baseline(benchmark: str, gains):
-    from envs.pi import GridCascadePI
-    return GridCascadePI(gains)
+    from envs.registry import get_benchmark
+    return get_benchmark(benchmark).make_baseline(gains)
 
 
 @dataclass(frozen=True)

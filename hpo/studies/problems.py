@@ -74,17 +74,17 @@ def kind_of(method: str) -> type[Problem]:
 
 
 def check_benchmark(name: Any) -> str:
-    from envs.factory import BENCHMARKS
-    return schema.check_choice("benchmark", name, BENCHMARKS)
+    from envs.registry import benchmark_names
+    return schema.check_choice("benchmark", name, benchmark_names())
 
 
 def make_test_case(benchmark: str, name: str, options: dict[str, Any]):
     """The benchmark's test case `name` with `options`; InputError for unknown names or options."""
-    from envs.testcases import get_test_case
+    from envs.registry import get_benchmark
     try:
-        return get_test_case(benchmark, name, **options)
-    except TypeError as exc:
-        raise InputError(f"objective.options: {exc}") from None
+        return get_benchmark(benchmark).test_case(name, **options)
+    except InputError as exc:
+        raise InputError(f"objective: {exc}") from None
 
 
 def diverged(trial: optuna.Trial, reason: str, on_diverged: str) -> float:
