@@ -21,7 +21,7 @@ import sqlite3
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Callable, TypeVar
+from typing import Any, Callable, Sequence, TypeVar
 
 import optuna
 import sqlalchemy.event
@@ -29,7 +29,7 @@ import sqlalchemy.exc
 from optuna.storages import BaseStorage, RDBStorage
 from optuna.storages._heartbeat import BaseHeartbeat
 from optuna.trial import FrozenTrial, TrialState
-from sqlalchemy.engine import make_url
+from sqlalchemy.engine import URL, make_url
 
 from envs.errors import InputError
 
@@ -38,6 +38,9 @@ BUSY_TIMEOUT_S = 30.0
 RETRY_ATTEMPTS = 10
 RETRY_BASE_S = 0.02          # first backoff; doubles per attempt (jittered), about 20 s in all
 SUPPORTED_DIALECTS = ("sqlite", "postgresql", "mysql")
+# the pip package of each SQLAlchemy driver, named when the driver is missing
+DRIVER_PACKAGES = {"psycopg2": "psycopg2-binary", "psycopg": "psycopg[binary]", "pg8000": "pg8000",
+                   "mysqldb": "mysqlclient", "pymysql": "PyMySQL"}
 
 T = TypeVar("T")
 
@@ -63,12 +66,26 @@ def resolve_url(url: str | None) -> str:
         raise InputError(f"--storage: unsupported database {parsed.get_backend_name()!r}; "
                          f"choose one of {', '.join(SUPPORTED_DIALECTS)}")
     if parsed.get_backend_name() != "sqlite":
+        _check_driver(parsed)
         return url
     if not parsed.database or parsed.database == ":memory:":
         raise InputError("--storage: an in-memory SQLite database cannot be shared by worker processes; "
                          "give a file, e.g. sqlite:///study.db")
     return parsed.set(database=str(Path(parsed.database).expanduser().absolute())).render_as_string(
         hide_password=False)
+
+
+def _check_driver(parsed: URL) -> None:
+    """InputError naming the pip package when the URL's database driver cannot be imported."""
+    try:
+        parsed.get_dialect().import_dbapi()
+    except sqlalchemy.exc.NoSuchModuleError:
+        raise InputError(f"--storage: unknown driver {parsed.drivername!r}; e.g. postgresql:// or "
+                         "postgresql+psycopg2://") from None
+    except ImportError:
+        driver = parsed.get_driver_name()
+        raise InputError(f"--storage: {parsed.get_backend_name()} needs the Python driver {driver}, which is not "
+                         f"installed (pip install {DRIVER_PACKAGES.get(driver, driver)})") from None
 
 
 def sqlite_path(url: str) -> Path | None:
@@ -226,6 +243,37 @@ def load_study(storage: BaseStorage, name: str, *, sampler: optuna.samplers.Base
         known = ", ".join(names) if names else "none"
         raise InputError(f"no study named {name!r} in {_where(storage)} (studies there: {known})")
     return optuna.load_study(study_name=name, storage=storage, sampler=sampler, pruner=pruner)
+
+
+def copy_studies(source_url: str, destination_url: str, names: Sequence[str] = ()) -> dict[str, int]:
+    """Copy studies (`names`, default all) from one storage to another; returns {name: trials copied}.
+
+    optuna.copy_study keeps the direction, the study's user and system attrs and every trial in
+    order (so with its number): state, values, params and distributions, intermediate values, user
+    and system attrs, start and end times. Heartbeats are not copied (a RUNNING trial arrives
+    without one; its lease then decides from its holder). Every name is checked, against both
+    storages, before anything is copied: a study missing from the source, or one the destination
+    already has, is refused.
+    """
+    source = open_storage(source_url)
+    available = study_names(source)
+    names = list(dict.fromkeys(names)) or available
+    if not names:
+        raise InputError(f"no studies in {_where(source)}")
+    missing = [name for name in names if name not in available]
+    if missing:
+        raise InputError(f"--study: no study named {missing[0]!r} in {_where(source)} "
+                         f"(studies there: {', '.join(available) or 'none'})")
+    destination = open_storage(destination_url, create=True)
+    taken = [name for name in names if name in study_names(destination)]
+    if taken:
+        raise InputError(f"study {taken[0]!r} already exists in {_where(destination)}; nothing was copied "
+                         "(copy the others with --study, or delete it there first)")
+    copied = {}
+    for name in names:
+        optuna.copy_study(from_study_name=name, from_storage=source, to_storage=destination)
+        copied[name] = len(source.get_all_trials(source.get_study_id_from_name(name), deepcopy=False))
+    return copied
 
 
 def _where(storage: BaseStorage) -> str:

@@ -1,6 +1,9 @@
+import itertools
 import os
 
 import pytest
+
+from postgres_server import PostgresServer, Unavailable
 
 # one torch/BLAS thread per test process: the suite runs on 2 cores
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -29,3 +32,24 @@ def sec_config():
         values = {f.name: paper[f.name] for f in dataclasses.fields(SecConfig) if f.name in paper}
         return SecConfig(**{**values, **overrides})
     return make
+
+
+@pytest.fixture(scope="session")
+def postgres_server():
+    """A throwaway PostgreSQL cluster for the session (tests/postgres_server.py); skips where none can be had."""
+    try:
+        server = PostgresServer.start()
+    except Unavailable as exc:
+        pytest.skip(f"PostgreSQL server unavailable: {exc}")
+    yield server
+    server.stop()
+    server.remove()
+
+
+_databases = itertools.count()
+
+
+@pytest.fixture
+def postgres_url(postgres_server):
+    """The URL of a new empty database on the session's server, one per test."""
+    return postgres_server.create_database(f"test_{next(_databases)}")

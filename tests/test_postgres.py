@@ -1,0 +1,165 @@
+"""Studies on a real PostgreSQL server (the session's throwaway cluster, tests/postgres_server.py):
+two workers, a worker killed with kill -9 then resume, and `storage copy` from SQLite to
+PostgreSQL and back.
+"""
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import optuna
+import pytest
+from optuna.distributions import FloatDistribution, IntDistribution
+from optuna.trial import TrialState
+
+from envs.errors import InputError
+from hpo import lease, storage, studies
+from hpo.cli import main
+from test_studies import pi_study
+
+REPO = Path(__file__).resolve().parents[1]
+TRIAL_FIELDS = ("number", "state", "values", "params", "distributions", "intermediate_values", "user_attrs",
+                "system_attrs", "datetime_start", "datetime_complete")
+
+
+def trials_of(url: str, name: str) -> list[optuna.trial.FrozenTrial]:
+    # what optuna-dashboard does: a plain optuna storage on the same database
+    return optuna.load_study(study_name=name, storage=url).get_trials()
+
+
+def running_trials(url: str, name: str) -> list[optuna.trial.FrozenTrial]:
+    """The RUNNING trials of a study that another process is creating and running (none yet: [])."""
+    try:
+        study = storage.load_study(storage.open_storage(url), name)
+    except InputError:
+        return []
+    return study.get_trials(states=(TrialState.RUNNING,))
+
+
+@pytest.mark.postgres
+def test_two_workers_share_one_postgres_database(tmp_path, postgres_url):
+    path = pi_study(tmp_path / "pi.yaml", trials=6)
+    result = studies.launch(path, name="pi", storage_url=postgres_url)
+    trials = trials_of(postgres_url, "pi")
+    # two workers that check the budget at the same moment may both start one more trial
+    assert 6 <= len(trials) <= 7 and all(t.state == TrialState.COMPLETE for t in trials)
+    assert len({tuple(sorted(t.params.items())) for t in trials}) == len(trials)
+    assert {t.user_attrs["worker"] for t in trials} == {0, 1}
+    assert [t.user_attrs["seed"] for t in trials] == list(range(len(trials)))
+    assert result.finished == len(trials) and result.best_value == max(t.value for t in trials)
+    assert studies.status("pi", storage_url=postgres_url).finished == len(trials)
+
+
+@pytest.mark.postgres
+def test_kill_9_a_worker_on_postgres_then_resume(tmp_path, postgres_url):
+    path = pi_study(tmp_path / "pi.yaml", trials=6, episodes=10, episode_steps=1000)
+    launcher = subprocess.Popen([sys.executable, "-m", "hpo.cli", "study", "launch", str(path), "--name", "pi",
+                                 "--storage", postgres_url], cwd=tmp_path, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+    deadline = time.monotonic() + 60
+    victim = None
+    while victim is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+        # a trial whose objective has drawn its parameters (one killed before that has none to keep)
+        running = [t for t in running_trials(postgres_url, "pi") if "pid" in t.user_attrs and t.params]
+        if not running:
+            continue
+        # freeze the worker, then make sure its trial is still the one running: a trial that
+        # finished between the poll and the signal would not be a killed trial
+        pid = running[0].user_attrs["pid"]
+        os.kill(pid, signal.SIGSTOP)
+        still = [t for t in running_trials(postgres_url, "pi") if t.number == running[0].number]
+        if still:
+            victim = still[0]
+        else:
+            os.kill(pid, signal.SIGCONT)
+    if victim is None:
+        launcher.kill()
+        pytest.fail(f"no trial started: {launcher.communicate()}")
+    before = {t.number: (t.params, t.value) for t in trials_of(postgres_url, "pi") if t.state == TrialState.COMPLETE}
+    os.kill(victim.user_attrs["pid"], signal.SIGKILL)
+    launcher.communicate(timeout=120)
+
+    studies.resume("pi", storage_url=postgres_url)
+    trials = trials_of(postgres_url, "pi")
+    assert not [t for t in trials if t.state in (TrialState.RUNNING, TrialState.WAITING)]
+    assert trials[victim.number].state == TrialState.FAIL
+    assert "is gone" in trials[victim.number].user_attrs["fail_reason"]
+    retries = [t for t in trials if lease.retried_from(t) == victim.number]
+    assert len(retries) == 1 and retries[0].state == TrialState.COMPLETE
+    assert retries[0].params == victim.params
+    assert retries[0].user_attrs["seed"] == victim.user_attrs["seed"]
+    for number, (params, value) in before.items():
+        assert (trials[number].params, trials[number].value) == (params, value)
+    assert 6 <= sum(t.state == TrialState.COMPLETE for t in trials) <= 7
+
+
+def make_varied_study(url: str, name: str) -> optuna.Study:
+    """A study with a trial in every state, intermediate values, a retry and attrs of every JSON kind."""
+    study = storage.create_study(storage.open_storage(url, create=True), name)
+    study.set_user_attr("definition", {"method": "pi", "search": {"x": {"low": 0.0, "high": 1.0}}})
+    study.set_user_attr("launches", 2)
+    study._storage.set_study_system_attr(study._study_id, "sweep_cells", [[0, 1], [1, 2]])
+    distributions = {"x": FloatDistribution(1e-3, 1.0, log=True), "n": IntDistribution(1, 8)}
+    for number in range(3):
+        trial = study.ask(distributions)
+        trial.set_user_attr("seed", number)
+        trial.set_user_attr("worker", number % 2)
+        for step in (100, 200):
+            trial.report(-1.0 / (number + step), step)
+        study.tell(trial, -float(number) - trial.params["x"])
+    study.tell(study.ask(distributions), state=TrialState.PRUNED)
+    study.ask(distributions)     # left RUNNING: a copy taken while a study runs
+    failed = study.ask(distributions)
+    failed.set_user_attr("seed", 4)
+    failed.set_user_attr("fail_reason", "worker 1 (pid 4242 on node7) is gone")
+    frozen = study.tell(failed, state=TrialState.FAIL)
+    lease.requeue(study, frozen, policy=lease.LeasePolicy(), reason="worker 1 (pid 4242 on node7) is gone")
+    return study
+
+
+def assert_same_trials(copy: list, original: list) -> None:
+    assert len(copy) == len(original)
+    for a, b in zip(copy, original):
+        for field in TRIAL_FIELDS:
+            assert getattr(a, field) == getattr(b, field), (b.number, field)
+
+
+@pytest.mark.postgres
+def test_storage_copy_sqlite_to_postgres_and_back(tmp_path, postgres_url, capsys):
+    sqlite_url = f"sqlite:///{tmp_path / 'laptop.db'}"
+    original = make_varied_study(sqlite_url, "varied")
+    make_varied_study(sqlite_url, "other")
+    assert {t.state for t in original.trials} == set(TrialState)
+
+    assert main(["storage", "copy", sqlite_url, postgres_url]) == 0
+    assert capsys.readouterr().out.splitlines() == ["copied study varied (7 trials)", "copied study other (7 trials)"]
+    back_url = f"sqlite:///{tmp_path / 'back.db'}"
+    assert main(["storage", "copy", postgres_url, back_url, "--study", "varied"]) == 0
+    assert optuna.get_all_study_names(back_url) == ["varied"]
+    for url in (postgres_url, back_url):
+        copy = optuna.load_study(study_name="varied", storage=url)
+        assert copy.direction == original.direction and copy.user_attrs == original.user_attrs
+        assert copy._storage.get_study_system_attrs(copy._study_id) == \
+            original._storage.get_study_system_attrs(original._study_id)
+        assert_same_trials(copy.trials, original.trials)
+    # the retry still points at the trial it retries
+    assert lease.retried_from(trials_of(back_url, "varied")[6]) == 5
+
+    # a destination that has the study already: refused, one line, nothing copied
+    capsys.readouterr()
+    assert main(["storage", "copy", sqlite_url, back_url]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "study 'varied' already exists" in err
+    assert optuna.get_all_study_names(back_url) == ["varied"]
+    with pytest.raises(InputError, match="no study named 'nope'"):
+        storage.copy_studies(sqlite_url, f"sqlite:///{tmp_path / 'new.db'}", ["nope"])
+    assert not (tmp_path / "new.db").exists()
+
+
+def test_postgres_url_without_its_driver_names_the_package(monkeypatch):
+    monkeypatch.setitem(sys.modules, "psycopg", None)      # what `import psycopg` sees without the package
+    with pytest.raises(InputError, match=r"needs the Python driver psycopg, .*\(pip install psycopg\[binary\]\)"):
+        storage.resolve_url("postgresql://user@db.example.org/studies")
