@@ -2,7 +2,18 @@
 (nothing else touches optuna's storage objects or their private parts).
 
 The storage URL is the only thing that changes between a laptop and a cluster. The default is
-an SQLite file in the working directory; `postgresql://user@host/db` works unchanged.
+an SQLite file in the working directory; `postgresql://user@host/db` works unchanged (driver:
+psycopg 3). `journal:///study.log` (relative) or `journal:////abs/study.log` is optuna's journal
+file, for one machine only:
+- it keeps no heartbeats (optuna's heartbeat and fail_stale_trials need an RDB storage), so
+  hpo.lease reaps a trial only when its holder was a process on this machine that is gone (or
+  it recorded no holder and started more than the grace period ago); a trial held on another
+  machine stays RUNNING for ever;
+- every process replays the whole log when it opens the study (slower as the log grows);
+- writers serialise on a lock file beside it; the lock of a writer killed while it wrote is
+  broken after 30 s (optuna's JournalFileSymlinkLock grace period);
+- a crash of the machine in the middle of a write can leave a torn last line, which optuna
+  refuses to read past.
 
 SQLite is put in WAL mode (readers never block the writer; the mode is stored in the file) and
 every connection waits up to `BUSY_TIMEOUT_S` for a lock and syncs at WAL checkpoints only
@@ -24,6 +35,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence, TypeVar
 
 import optuna
+import optuna.storages.journal
 import sqlalchemy.event
 import sqlalchemy.exc
 from optuna.storages import BaseStorage, RDBStorage
@@ -37,7 +49,8 @@ DEFAULT_FILE = "sec_hpo.db"
 BUSY_TIMEOUT_S = 30.0
 RETRY_ATTEMPTS = 10
 RETRY_BASE_S = 0.02          # first backoff; doubles per attempt (jittered), about 20 s in all
-SUPPORTED_DIALECTS = ("sqlite", "postgresql", "mysql")
+SUPPORTED_DIALECTS = ("sqlite", "postgresql", "mysql", "journal")
+FILE_SCHEMES = ("sqlite", "journal")       # storages in one local file
 # the pip package of each SQLAlchemy driver, named when the driver is missing
 DRIVER_PACKAGES = {"psycopg2": "psycopg2-binary", "psycopg": "psycopg[binary]", "pg8000": "pg8000",
                    "mysqldb": "mysqlclient", "pymysql": "PyMySQL"}
@@ -52,8 +65,8 @@ def default_url() -> str:
 def resolve_url(url: str | None) -> str:
     """The absolute form of a storage URL (None = the default file in the working directory).
 
-    A relative SQLite path is anchored at the working directory, so worker processes and a later
-    `resume` from elsewhere open the same file.
+    A relative SQLite or journal path is anchored at the working directory, so worker processes
+    and a later `resume` from elsewhere open the same file.
     """
     if url is None:
         return default_url()
@@ -65,12 +78,12 @@ def resolve_url(url: str | None) -> str:
     if parsed.get_backend_name() not in SUPPORTED_DIALECTS:
         raise InputError(f"--storage: unsupported database {parsed.get_backend_name()!r}; "
                          f"choose one of {', '.join(SUPPORTED_DIALECTS)}")
-    if parsed.get_backend_name() != "sqlite":
+    if parsed.get_backend_name() not in FILE_SCHEMES:
         _check_driver(parsed)
         return url
     if not parsed.database or parsed.database == ":memory:":
-        raise InputError("--storage: an in-memory SQLite database cannot be shared by worker processes; "
-                         "give a file, e.g. sqlite:///study.db")
+        raise InputError(f"--storage: an in-memory {parsed.get_backend_name()} storage cannot be shared by worker "
+                         f"processes; give a file, e.g. {parsed.get_backend_name()}:///study.db")
     return parsed.set(database=str(Path(parsed.database).expanduser().absolute())).render_as_string(
         hide_password=False)
 
@@ -81,22 +94,23 @@ def _check_driver(parsed: URL) -> None:
         parsed.get_dialect().import_dbapi()
     except sqlalchemy.exc.NoSuchModuleError:
         raise InputError(f"--storage: unknown driver {parsed.drivername!r}; e.g. postgresql:// or "
-                         "postgresql+psycopg2://") from None
+                         "postgresql+psycopg://") from None
     except ImportError:
         driver = parsed.get_driver_name()
         raise InputError(f"--storage: {parsed.get_backend_name()} needs the Python driver {driver}, which is not "
                          f"installed (pip install {DRIVER_PACKAGES.get(driver, driver)})") from None
 
 
-def sqlite_path(url: str) -> Path | None:
-    """The database file of an SQLite URL; None for server databases."""
+def database_file(url: str) -> Path | None:
+    """The file of an SQLite or journal URL; None for server databases."""
     parsed = make_url(url)
-    return Path(parsed.database) if parsed.get_backend_name() == "sqlite" else None
+    return Path(parsed.database) if parsed.get_backend_name() in FILE_SCHEMES else None
 
 
 def check_writable(url: str) -> None:
-    """Raise InputError unless the SQLite file of `url` can be created or written; creates nothing."""
-    path = sqlite_path(url)
+    """Raise InputError unless the SQLite or journal file of `url` can be created or written;
+    creates nothing."""
+    path = database_file(url)
     if path is None:
         return
     if path.exists():
@@ -176,23 +190,36 @@ def _connect_read_only(path: Path) -> sqlite3.Connection:
     return sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=BUSY_TIMEOUT_S, check_same_thread=False)
 
 
+class JournalFileStorage(optuna.storages.JournalStorage):
+    """optuna's journal storage on one local file, with its URL (for messages, like RDBStorage.url)."""
+
+    def __init__(self, path: Path) -> None:
+        super().__init__(optuna.storages.journal.JournalFileBackend(str(path)))
+        self.url = f"journal:///{path}"
+
+
 def open_storage(url: str | None = None, *, create: bool = False, heartbeat_s: int | None = None,
-                 grace_s: int | None = None, read_only: bool = False) -> RetryingRDBStorage:
+                 grace_s: int | None = None, read_only: bool = False) -> RetryingRDBStorage | JournalFileStorage:
     """Open the storage at `url` (None = the default SQLite file in the working directory).
 
-    `create=False` refuses a missing SQLite file instead of making an empty one. `heartbeat_s`
-    and `grace_s` set optuna's trial heartbeat (hpo.lease.LeasePolicy.storage_options).
-    `read_only=True` (status, export) opens an SQLite file without writing to it, so it works on
-    a read-only file or mount.
+    `create=False` refuses a missing SQLite or journal file instead of making an empty one.
+    `heartbeat_s` and `grace_s` set optuna's trial heartbeat (hpo.lease.LeasePolicy.storage_options;
+    a journal has none). `read_only=True` (status, export) opens an SQLite file without writing to
+    it, so it works on a read-only file or mount (a journal file must be writable: optuna opens it
+    for appending).
     """
     url = resolve_url(url)
-    path = sqlite_path(url)
-    engine_kwargs: dict[str, Any] = {}
+    path = database_file(url)
     if path is not None:
         if not create and not path.exists():
             raise InputError(f"--storage: no study database at {path}")
         if path.exists() and not path.is_file():
             raise InputError(f"--storage: {path} is not a file")
+    if make_url(url).get_backend_name() == "journal":
+        check_writable(url)
+        return JournalFileStorage(path)
+    engine_kwargs: dict[str, Any] = {}
+    if path is not None:
         if read_only:
             engine_kwargs["creator"] = functools.partial(_connect_read_only, path)
         else:
@@ -282,8 +309,8 @@ def _where(storage: BaseStorage) -> str:
 
 
 def study_exists(url: str, name: str) -> bool:
-    """Whether `url` (an existing database) holds a study `name`; False for a missing SQLite file."""
-    path = sqlite_path(resolve_url(url))
+    """Whether `url` (an existing database) holds a study `name`; False for a missing SQLite or journal file."""
+    path = database_file(resolve_url(url))
     if path is not None and not path.exists():
         return False
     return name in study_names(open_storage(url))
@@ -307,13 +334,15 @@ def check_study_name(name: str) -> str:
 # --- trials: what hpo.lease and hpo.workers need below optuna's public Study API -------------------
 
 def record_heartbeat(study: optuna.Study, trial: optuna.Trial) -> None:
-    study._storage.record_heartbeat(trial._trial_id)
+    # a journal keeps no heartbeats (module docstring)
+    if isinstance(study._storage, BaseHeartbeat):
+        study._storage.record_heartbeat(trial._trial_id)
 
 
 def expired_trials(study: optuna.Study) -> set[int]:
     """Numbers of the RUNNING trials whose heartbeat is older than the storage's grace period."""
     opened = study._storage
-    if not opened.get_heartbeat_interval():
+    if not isinstance(opened, BaseHeartbeat) or not opened.get_heartbeat_interval():
         return set()
     # optuna answers this query only at the storage level (its own stale-trial reaper uses it)
     return {opened.get_trial_number_from_id(trial_id) for trial_id in opened._get_stale_trial_ids(study._study_id)}

@@ -1,6 +1,6 @@
-"""Studies on a real PostgreSQL server (the session's throwaway cluster, tests/postgres_server.py):
-two workers, a worker killed with kill -9 then resume, and `storage copy` from SQLite to
-PostgreSQL and back.
+"""Studies on a real PostgreSQL server (the session's throwaway cluster, tests/postgres_server.py)
+and on optuna's journal file: two workers, a worker killed with kill -9 then resume; and `storage
+copy` from SQLite to PostgreSQL and back.
 """
 import os
 import signal
@@ -25,8 +25,7 @@ TRIAL_FIELDS = ("number", "state", "values", "params", "distributions", "interme
 
 
 def trials_of(url: str, name: str) -> list[optuna.trial.FrozenTrial]:
-    # what optuna-dashboard does: a plain optuna storage on the same database
-    return optuna.load_study(study_name=name, storage=url).get_trials()
+    return storage.load_study(storage.open_storage(url), name).get_trials()
 
 
 def running_trials(url: str, name: str) -> list[optuna.trial.FrozenTrial]:
@@ -38,39 +37,44 @@ def running_trials(url: str, name: str) -> list[optuna.trial.FrozenTrial]:
     return study.get_trials(states=(TrialState.RUNNING,))
 
 
-@pytest.mark.postgres
-def test_two_workers_share_one_postgres_database(tmp_path, postgres_url):
+@pytest.fixture(params=[pytest.param("postgres", marks=pytest.mark.postgres), "journal"])
+def study_url(request, tmp_path):
+    if request.param == "postgres":
+        return request.getfixturevalue("postgres_url")
+    return f"journal:///{tmp_path / 'studies.log'}"
+
+
+def test_two_workers_share_one_storage(tmp_path, study_url):
     path = pi_study(tmp_path / "pi.yaml", trials=6)
-    result = studies.launch(path, name="pi", storage_url=postgres_url)
-    trials = trials_of(postgres_url, "pi")
+    result = studies.launch(path, name="pi", storage_url=study_url)
+    trials = trials_of(study_url, "pi")
     # two workers that check the budget at the same moment may both start one more trial
     assert 6 <= len(trials) <= 7 and all(t.state == TrialState.COMPLETE for t in trials)
     assert len({tuple(sorted(t.params.items())) for t in trials}) == len(trials)
     assert {t.user_attrs["worker"] for t in trials} == {0, 1}
     assert [t.user_attrs["seed"] for t in trials] == list(range(len(trials)))
     assert result.finished == len(trials) and result.best_value == max(t.value for t in trials)
-    assert studies.status("pi", storage_url=postgres_url).finished == len(trials)
+    assert studies.status("pi", storage_url=study_url).finished == len(trials)
 
 
-@pytest.mark.postgres
-def test_kill_9_a_worker_on_postgres_then_resume(tmp_path, postgres_url):
+def test_kill_9_a_worker_then_resume(tmp_path, study_url):
     path = pi_study(tmp_path / "pi.yaml", trials=6, episodes=10, episode_steps=1000)
     launcher = subprocess.Popen([sys.executable, "-m", "hpo.cli", "study", "launch", str(path), "--name", "pi",
-                                 "--storage", postgres_url], cwd=tmp_path, stdout=subprocess.PIPE,
+                                 "--storage", study_url], cwd=tmp_path, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
     deadline = time.monotonic() + 60
     victim = None
     while victim is None and time.monotonic() < deadline:
         time.sleep(0.1)
         # a trial whose objective has drawn its parameters (one killed before that has none to keep)
-        running = [t for t in running_trials(postgres_url, "pi") if "pid" in t.user_attrs and t.params]
+        running = [t for t in running_trials(study_url, "pi") if "pid" in t.user_attrs and t.params]
         if not running:
             continue
         # freeze the worker, then make sure its trial is still the one running: a trial that
         # finished between the poll and the signal would not be a killed trial
         pid = running[0].user_attrs["pid"]
         os.kill(pid, signal.SIGSTOP)
-        still = [t for t in running_trials(postgres_url, "pi") if t.number == running[0].number]
+        still = [t for t in running_trials(study_url, "pi") if t.number == running[0].number]
         if still:
             victim = still[0]
         else:
@@ -78,12 +82,12 @@ def test_kill_9_a_worker_on_postgres_then_resume(tmp_path, postgres_url):
     if victim is None:
         launcher.kill()
         pytest.fail(f"no trial started: {launcher.communicate()}")
-    before = {t.number: (t.params, t.value) for t in trials_of(postgres_url, "pi") if t.state == TrialState.COMPLETE}
+    before = {t.number: (t.params, t.value) for t in trials_of(study_url, "pi") if t.state == TrialState.COMPLETE}
     os.kill(victim.user_attrs["pid"], signal.SIGKILL)
     launcher.communicate(timeout=120)
 
-    studies.resume("pi", storage_url=postgres_url)
-    trials = trials_of(postgres_url, "pi")
+    studies.resume("pi", storage_url=study_url)
+    trials = trials_of(study_url, "pi")
     assert not [t for t in trials if t.state in (TrialState.RUNNING, TrialState.WAITING)]
     assert trials[victim.number].state == TrialState.FAIL
     assert "is gone" in trials[victim.number].user_attrs["fail_reason"]
@@ -128,7 +132,7 @@ def assert_same_trials(copy: list, original: list) -> None:
 
 
 @pytest.mark.postgres
-def test_storage_copy_sqlite_to_postgres_and_back(tmp_path, postgres_url, capsys):
+def test_storage_copy_sqlite_to_postgres_and_back_and_to_a_journal(tmp_path, postgres_url, capsys):
     sqlite_url = f"sqlite:///{tmp_path / 'laptop.db'}"
     original = make_varied_study(sqlite_url, "varied")
     make_varied_study(sqlite_url, "other")
@@ -139,8 +143,10 @@ def test_storage_copy_sqlite_to_postgres_and_back(tmp_path, postgres_url, capsys
     back_url = f"sqlite:///{tmp_path / 'back.db'}"
     assert main(["storage", "copy", postgres_url, back_url, "--study", "varied"]) == 0
     assert optuna.get_all_study_names(back_url) == ["varied"]
-    for url in (postgres_url, back_url):
-        copy = optuna.load_study(study_name="varied", storage=url)
+    journal_url = f"journal:///{tmp_path / 'varied.log'}"
+    assert main(["storage", "copy", back_url, journal_url]) == 0
+    for url in (postgres_url, back_url, journal_url):
+        copy = storage.load_study(storage.open_storage(url), "varied")
         assert copy.direction == original.direction and copy.user_attrs == original.user_attrs
         assert copy._storage.get_study_system_attrs(copy._study_id) == \
             original._storage.get_study_system_attrs(original._study_id)
