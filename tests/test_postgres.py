@@ -47,12 +47,13 @@ def study_url(request, tmp_path):
 def test_two_workers_share_one_storage(tmp_path, study_url):
     path = pi_study(tmp_path / "pi.yaml", trials=6)
     result = studies.launch(path, name="pi", storage_url=study_url)
-    trials = trials_of(study_url, "pi")
-    # two workers that check the budget at the same moment may both start one more trial
-    assert 6 <= len(trials) <= 7 and all(t.state == TrialState.COMPLETE for t in trials)
+    everything = trials_of(study_url, "pi")
+    assert not [t for t in everything if t.state in (TrialState.RUNNING, TrialState.WAITING)]
+    trials = [t for t in everything if t.state == TrialState.COMPLETE]
+    assert len(trials) == 6
     assert len({tuple(sorted(t.params.items())) for t in trials}) == len(trials)
     assert {t.user_attrs["worker"] for t in trials} == {0, 1}
-    assert [t.user_attrs["seed"] for t in trials] == list(range(len(trials)))
+    assert [t.user_attrs["seed"] for t in trials] == [t.number for t in trials]
     assert result.finished == len(trials) and result.best_value == max(t.value for t in trials)
     assert studies.status("pi", storage_url=study_url).finished == len(trials)
 
@@ -97,7 +98,7 @@ def test_kill_9_a_worker_then_resume(tmp_path, study_url):
     assert retries[0].user_attrs["seed"] == victim.user_attrs["seed"]
     for number, (params, value) in before.items():
         assert (trials[number].params, trials[number].value) == (params, value)
-    assert 6 <= sum(t.state == TrialState.COMPLETE for t in trials) <= 7
+    assert sum(t.state == TrialState.COMPLETE for t in trials) == 6
 
 
 def make_varied_study(url: str, name: str) -> optuna.Study:
