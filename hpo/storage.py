@@ -233,12 +233,15 @@ def _where(storage: BaseStorage) -> str:
     return make_url(url).render_as_string() if url else "the storage"
 
 
+def database_exists(url: str) -> bool:
+    """False only for an SQLite file that does not exist yet (a server database always exists)."""
+    path = sqlite_path(resolve_url(url))
+    return path is None or path.exists()
+
+
 def study_exists(url: str, name: str) -> bool:
     """Whether `url` (an existing database) holds a study `name`; False for a missing SQLite file."""
-    path = sqlite_path(resolve_url(url))
-    if path is not None and not path.exists():
-        return False
-    return name in study_names(open_storage(url))
+    return database_exists(url) and name in study_names(open_storage(url, read_only=True))
 
 
 NAME_MAX = 200

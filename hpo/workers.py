@@ -96,7 +96,8 @@ class StopSignals:
 
 # --- the pool ---------------------------------------------------------------------------------
 
-def run_pool(target: Callable[[Worker], None], seeds: Sequence[int], *, name: str = "worker") -> None:
+def run_pool(target: Callable[[Worker], None], seeds: Sequence[int], *, name: str = "worker",
+             on_tick: Callable[[], None] | None = None) -> None:
     """Run `target(Worker(i, seeds[i]))` in one spawned process per seed, until all have exited.
 
     `target` must be picklable (a module-level function or a functools.partial of one).
@@ -119,7 +120,7 @@ def run_pool(target: Callable[[Worker], None], seeds: Sequence[int], *, name: st
 
     previous = {signum: signal.signal(signum, forward) for signum in (signal.SIGTERM, signal.SIGINT)}
     try:
-        _wait(processes)
+        _wait(processes, on_tick)
     finally:
         for signum, handler in previous.items():
             signal.signal(signum, handler)
@@ -130,12 +131,15 @@ def run_pool(target: Callable[[Worker], None], seeds: Sequence[int], *, name: st
         raise WorkerError(f"{', '.join(errors)} stopped on an error (traceback above)")
 
 
-def _wait(processes: list[multiprocessing.Process]) -> None:
-    """Wait for every process; after the first error exit, stop the rest (and kill after STOP_WAIT_S)."""
+def _wait(processes: list[multiprocessing.Process], on_tick: Callable[[], None] | None = None) -> None:
+    """Wait for every process, calling `on_tick()` about once a second; after the first error exit,
+    stop the rest (and kill after STOP_WAIT_S)."""
     stopping_since: float | None = None
     running = set(processes)
     while running:
         multiprocessing.connection.wait([p.sentinel for p in running], timeout=1.0)
+        if on_tick is not None:
+            on_tick()
         for process in [p for p in running if not p.is_alive()]:
             running.discard(process)
             if process.exitcode < 0:
@@ -203,12 +207,13 @@ def finished_count(study: optuna.Study) -> int:
     return len(study.get_trials(deepcopy=False, states=FINISHED))
 
 
-def wants_work(study: optuna.Study, budget: int) -> bool:
-    """Queued trials always run; a new one only while finished + running trials stay under budget."""
+def wants_work(study: optuna.Study, budget: int, *, queued_only: bool = False) -> bool:
+    """Queued trials always run; a new one only while finished + running trials stay under budget
+    (and never where `queued_only`: sweeps run their enqueued cells and nothing else)."""
     counts = trial_counts(study)
     if counts[TrialState.WAITING]:
         return True
-    return sum(counts[state] for state in FINISHED) + counts[TrialState.RUNNING] < budget
+    return not queued_only and sum(counts[state] for state in FINISHED) + counts[TrialState.RUNNING] < budget
 
 
 def over_budget(study: optuna.Study, trial: optuna.Trial, budget: int) -> bool:
@@ -226,7 +231,7 @@ def over_budget(study: optuna.Study, trial: optuna.Trial, budget: int) -> bool:
 
 def run_trials(worker: Worker, study: optuna.Study, objective: Callable[[optuna.Trial], float], *,
                budget: int, policy: lease.LeasePolicy, trial_seed: Callable[[int], int],
-               signals: StopSignals | None = None) -> None:
+               signals: StopSignals | None = None, queued_only: bool = False) -> None:
     """Run trials of `study` until `budget` trials have finished, the study is halted or a stop
     signal arrives (`signals`: default the process's SIGTERM/SIGINT handlers).
     A trial without a `seed` user attr gets `trial_seed(trial.number)`. A new trial that turns out
@@ -236,13 +241,14 @@ def run_trials(worker: Worker, study: optuna.Study, objective: Callable[[optuna.
     holder = lease.Holder.current(worker.index)
     while not signals.received:
         lease.reap_stale(study, policy)
-        if study.user_attrs.get(HALTED_ATTR) or not wants_work(study, budget):
+        if study.user_attrs.get(HALTED_ATTR) or not wants_work(study, budget, queued_only=queued_only):
             return
         with warnings.catch_warnings():
             # optuna's note that its heartbeat expects Study.optimize: hpo.lease beats here instead
             warnings.simplefilter("ignore", UserWarning)
             trial = study.ask()
-        if not lease.was_queued(study, trial) and over_budget(study, trial, budget):
+        # a new trial where the queue emptied meanwhile (queued_only) or beyond the budget is not run
+        if not lease.was_queued(study, trial) and (queued_only or over_budget(study, trial, budget)):
             lease.give_back(study, trial)
             continue
         try:

@@ -11,7 +11,7 @@ import functools
 import itertools
 import logging
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import optuna
@@ -39,7 +39,7 @@ def open_study(url: str, name: str, *, sampler_seed: int | None = None,
     return storage.load_study(opened, name, sampler=sampler, pruner=make_pruner(definition)), definition
 
 
-def _store_definition(study: optuna.Study, definition: StudyDefinition, source: str | None,
+def store_definition(study: optuna.Study, definition: StudyDefinition, source: str | None,
                       overrides: dict[str, int]) -> None:
     study.set_user_attr("definition", definition.to_dict())
     study.set_user_attr("fingerprint", fingerprint(definition))
@@ -55,16 +55,22 @@ def _study_worker(url: str, name: str, worker: worker_pool.Worker) -> None:
     warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
     study, definition = open_study(url, name, sampler_seed=worker.seed)
     worker_pool.run_trials(worker, study, definition.problem.objective(definition), budget=definition.trials,
-                           policy=definition.lease, trial_seed=definition.trial_seed)
+                           policy=definition.lease, trial_seed=definition.trial_seed,
+                           queued_only=definition.problem.queued_only)
 
 
-def run(url: str, name: str) -> None:
-    """Run the stored definition of study `name` to its budget in its worker processes.
+def run(url: str, name: str, *, executor: str = "local", on_tick: Callable[[], None] | None = None) -> None:
+    """Run the stored definition of study `name` to its budget in worker processes started by
+    `executor` (hpo.executors); `on_tick()` is called about once a second meanwhile (progress).
 
     A pool ends short of the budget when a worker was killed after the others had stopped
     taking trials; its re-queued trial then gets a new pool, as long as pools make progress.
     """
+    from hpo.executors import get_executor
+
+    start_workers = get_executor(executor)
     study, definition = open_study(url, name)
+    queued_only = definition.problem.queued_only
     launch_number = int(study.user_attrs.get("launches", 0)) + 1
     study.set_user_attr("launches", launch_number)
     study.set_user_attr(worker_pool.HALTED_ATTR, None)
@@ -72,14 +78,14 @@ def run(url: str, name: str) -> None:
     progress = -1
     for pool_number in itertools.count():
         finished = worker_pool.finished_count(study)
-        if finished == progress or not worker_pool.wants_work(study, definition.trials):
+        if finished == progress or not worker_pool.wants_work(study, definition.trials, queued_only=queued_only):
             return      # done, or the last pool finished nothing: what is left waits for `resume`
         progress = finished
         # new sampler seeds per pool: a resumed random sampler must not replay its draws
         seeds = [int(s) for s in np.random.SeedSequence([definition.seed, launch_number, pool_number])
                  .generate_state(definition.workers) % 2 ** 31]
         try:
-            worker_pool.run_pool(functools.partial(_study_worker, url, name), seeds)
+            start_workers(functools.partial(_study_worker, url, name), seeds, on_tick=on_tick)
         finally:
             # every local worker has exited: their unfinished trials are stale now, not RUNNING
             lease.reap_stale(study, definition.lease)
@@ -96,12 +102,14 @@ def launch(path: str | Path, *, name: str | None = None, storage_url: str | None
 
     overrides = _given(trials, workers)
     definition = load_definition(path).with_overrides(**overrides)
+    if definition.problem.launch_hint:
+        raise InputError(f"{path}: method {definition.method}: {definition.problem.launch_hint}")
     name = storage.check_study_name(name if name is not None else Path(path).stem)
     params = definition.problem.paper_params(definition) if enqueue_paper else None
     url = storage.resolve_url(storage_url)
     storage.check_writable(url)
     study = storage.create_study(storage.open_storage(url, create=True), name)
-    _store_definition(study, definition, str(Path(path).resolve()), overrides)
+    store_definition(study, definition, str(Path(path).resolve()), overrides)
     if params is not None:
         study.enqueue_trial(params, user_attrs={"source": "paper"})
     run(url, name)
@@ -133,7 +141,7 @@ def resume(name: str, *, storage_url: str | None = None, trials: int | None = No
                              f"restore it, launch a new study with --name, or pass --force to adopt it")
         log.warning("study %s adopts the changed definition (%s)", name, changes)
     _warn_provenance(name, study.user_attrs.get("provenance", {}))
-    _store_definition(study, definition, source, overrides)
+    store_definition(study, definition, source, overrides)
     run(url, name)
     return status(name, storage_url=url)
 

@@ -22,6 +22,8 @@ class Problem:
     """What a kind of study problem offers the engine (see the module docstring)."""
 
     KEYS: ClassVar[list[str]] = []
+    queued_only: ClassVar[bool] = False    # workers run only enqueued trials (sweep cells), never sample new ones
+    launch_hint: ClassVar[str | None] = None   # why `study launch` cannot make this kind, if it cannot
     fixed: dict[str, Any]
     report_every: int = 1              # training steps between intermediate values (pruners' step unit)
 
@@ -63,10 +65,11 @@ def kinds() -> dict[str, type[Problem]]:
     """method -> problem kind."""
     from hpo.studies.agent_problem import AgentProblem
     from hpo.studies.pi_problem import PIProblem
-    return {**{method: AgentProblem for method in schema.METHODS}, "pi": PIProblem}
+    from hpo.studies.sweep_problem import SweepProblem
+    return {**{method: AgentProblem for method in schema.METHODS}, "pi": PIProblem, "sweep": SweepProblem}
 
 
-METHODS = (*schema.METHODS, "pi")
+METHODS = (*schema.METHODS, "pi", "sweep")
 
 
 def kind_of(method: str) -> type[Problem]:

@@ -1,0 +1,109 @@
+"""`sec-hpo sweep`: seed sweeps (hpo.sweeps) — run, resume, status, list.
+
+Every subcommand takes --storage URL (default: $SEC_HPO_STORAGE, else sqlite:///sec_hpo.db in the
+working directory); a sweep lives in the same database as the studies.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from hpo.study_cmd import STORAGE_HELP
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "sweep", help="seed sweeps: train many seeded agents per method from one configuration",
+        description="Train seeds x methods from one configuration in parallel worker processes, score every "
+                    "agent on every test case of its benchmark and store it all (resumable).")
+    commands = parser.add_subparsers(dest="sweep_command", metavar="SUBCOMMAND", required=True)
+
+    run = commands.add_parser(
+        "run", help="create a sweep (or add seeds to it) and train its cells",
+        description="Create sweep --name, or add new --seeds to it (same configuration only), and train every "
+                    "cell (configuration x method x seed) that is not done.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    run.add_argument("--config", default="paper", metavar="paper|FILE|study:NAME[#K]",
+                     help="the paper's configuration, a run file (studies/runs/), or the K best trials of a study")
+    run.add_argument("--benchmark", help="benchmark (default: the config's, else grid)")
+    run.add_argument("--methods", nargs="+", metavar="METHOD", help="sec-ddpg and/or ddpg (default: the config's "
+                     "method; for paper both)")
+    run.add_argument("--seeds", required=True, help="seeds, e.g. 100-131 or 0,1,5-7")
+    run.add_argument("--steps", type=int, help="training steps per cell (default: the config's budget)")
+    run.add_argument("--workers", type=int, default=1, help="worker processes")
+    run.add_argument("--name", required=True, help="sweep name")
+    run.add_argument("--testcases", nargs="+", metavar="NAME", help="test cases (default: every test case)")
+    run.add_argument("--root", metavar="DIR", help="directory of the cells' run directories "
+                                                   "(default: runs/sweeps/NAME)")
+    run.add_argument("--allow-tuning-seeds", action="store_true",
+                     help="allow seeds the source study tuned on (study:NAME only; results then overfit)")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.set_defaults(func=run_run)
+
+    resume = commands.add_parser("resume", help="continue a sweep: killed and failed cells run again",
+                                 description="Re-queue killed (stale) cells and failed ones (up to the retry cap) "
+                                             "and train what is not done.")
+    resume.add_argument("name", help="sweep name")
+    resume.add_argument("--workers", type=int, help="worker processes (default: as before)")
+    resume.add_argument("--no-progress", action="store_true", help="no progress bar")
+    resume.set_defaults(func=run_resume)
+
+    status = commands.add_parser("status", help="per method: done, running, failed, pending; throughput, ETA")
+    status.add_argument("name", help="sweep name")
+    status.add_argument("--json", action="store_true", help="one JSON object with a `runs` list")
+    status.set_defaults(func=run_status)
+
+    listing = commands.add_parser("list", help="the sweeps in the storage")
+    listing.set_defaults(func=run_list)
+
+    for sub in (run, resume, status, listing):
+        sub.add_argument("--storage", metavar="URL", help=STORAGE_HELP)
+
+
+def _guarded(start, name: str) -> int:
+    from hpo import workers
+    from hpo.study_cmd import _log_setup
+
+    _log_setup()
+    try:
+        result = start()
+    except workers.Interrupted as exc:
+        print(f"sec-hpo: interrupted by {exc}: running cells were failed and re-queued; continue with "
+              f"`sec-hpo sweep resume {name}`", file=sys.stderr)
+        return 130
+    print(result.text())
+    return 0
+
+
+def run_run(args: argparse.Namespace) -> int:
+    from hpo import sweeps
+    return _guarded(lambda: sweeps.run(config=args.config, benchmark=args.benchmark, methods=args.methods,
+                                       seeds=args.seeds, steps=args.steps, workers=args.workers, name=args.name,
+                                       test_cases=args.testcases, storage_url=args.storage, root=args.root,
+                                       allow_tuning_seeds=args.allow_tuning_seeds, progress=not args.no_progress),
+                    args.name)
+
+
+def run_resume(args: argparse.Namespace) -> int:
+    from hpo import sweeps
+    return _guarded(lambda: sweeps.resume(args.name, storage_url=args.storage, workers=args.workers,
+                                          progress=not args.no_progress), args.name)
+
+
+def run_status(args: argparse.Namespace) -> int:
+    from hpo import sweeps
+    result = sweeps.status(args.name, storage_url=args.storage)
+    print(json.dumps(result.to_json(), indent=2, default=str) if args.json else result.text())
+    return 0
+
+
+def run_list(args: argparse.Namespace) -> int:
+    from hpo import sweeps
+    found = sweeps.list_sweeps(storage_url=args.storage)
+    if not found:
+        print("no sweeps")
+    for s in found:
+        counts = {state: sum(c.get(state, 0) for c in s.counts.values()) for state in ("done", "running", "failed", "pending")}
+        print(f"{s.name}: {s.benchmark}, config {s.source}, {s.steps} steps; " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+    return 0
