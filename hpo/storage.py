@@ -228,6 +228,11 @@ def load_study(storage: BaseStorage, name: str, *, sampler: optuna.samplers.Base
     return optuna.load_study(study_name=name, storage=storage, sampler=sampler, pruner=pruner)
 
 
+def display_url(url: str) -> str:
+    """`url` without its password, for messages."""
+    return make_url(url).render_as_string()
+
+
 def _where(storage: BaseStorage) -> str:
     url = getattr(storage, "url", None)
     return make_url(url).render_as_string() if url else "the storage"
@@ -240,8 +245,22 @@ def database_exists(url: str) -> bool:
 
 
 def study_exists(url: str, name: str) -> bool:
-    """Whether `url` (an existing database) holds a study `name`; False for a missing SQLite file."""
-    return database_exists(url) and name in study_names(open_storage(url, read_only=True))
+    """Whether `url` holds a study `name`; False for a missing SQLite file or one without tables yet
+    (another process is creating it). Reads only."""
+    url = resolve_url(url)
+    path = sqlite_path(url)
+    if path is None:
+        return name in study_names(open_storage(url))
+    if not path.exists():
+        return False
+    try:
+        with contextlib.closing(_connect_read_only(path)) as connection:
+            tables = {row[0] for row in connection.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            if "studies" not in tables:
+                return False
+            return connection.execute("SELECT 1 FROM studies WHERE study_name = ?", (name,)).fetchone() is not None
+    except sqlite3.DatabaseError as exc:
+        raise InputError(f"--storage: {path} is not a usable SQLite database ({exc})") from None
 
 
 NAME_MAX = 200

@@ -94,7 +94,10 @@ def _from_study(text: str, methods: list[str], storage_url: str | None) -> Confi
     k = int(top) if top.isdigit() and int(top) >= 1 else None
     if top and k is None:
         raise InputError(f"--config study:{text}: expected study:NAME or study:NAME#K with K >= 1")
-    study, definition = open_study(storage.resolve_url(storage_url), name, read_only=True)
+    url = storage.resolve_url(storage_url)
+    if not storage.study_exists(url, name):
+        raise InputError(f"--config study:{name}: no study named {name!r} in {storage.display_url(url)}")
+    study, definition = open_study(url, name, read_only=True)
     problem = definition.problem
     if not isinstance(problem, AgentProblem):
         raise InputError(f"--config study:{name}: a {definition.method} study has no agent configuration to sweep")
@@ -113,8 +116,10 @@ def _from_study(text: str, methods: list[str], storage_url: str | None) -> Confi
 def run(*, config: str = "paper", benchmark: str | None = None, methods: list[str] | None = None,
         seeds: str | list[int], steps: int | None = None, workers: int = 1, name: str,
         test_cases: list[str] | None = None, storage_url: str | None = None, root: str | Path | None = None,
-        allow_tuning_seeds: bool = False, executor: str = "local", progress: bool = True) -> SweepStatus:
-    """Create sweep `name` (or add new seeds to it) and train its cells that are not done."""
+        allow_tuning_seeds: bool = False, executor: str = "local", progress: bool = True,
+        create_only: bool = False) -> SweepStatus:
+    """Create sweep `name` (or add new seeds to it) and train its cells that are not done
+    (`create_only`: only create and enqueue; `resume` or workers train them later)."""
     from envs.registry import get_benchmark
 
     name = storage.check_study_name(name)
@@ -176,6 +181,8 @@ def run(*, config: str = "paper", benchmark: str | None = None, methods: list[st
         study = storage.create_study(storage.open_storage(url, create=True), name)
     store_definition(study, definition, config, {"workers": workers})
     enqueue_cells(study, definition)
+    if create_only:
+        return status(name, storage_url=url)
     return _run(url, name, executor=executor, progress=progress)
 
 
