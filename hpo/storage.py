@@ -303,17 +303,39 @@ def copy_studies(source_url: str, destination_url: str, names: Sequence[str] = (
     return copied
 
 
+def display_url(url: str) -> str:
+    """`url` without its password, for messages."""
+    return make_url(url).render_as_string()
+
+
 def _where(storage: BaseStorage) -> str:
     url = getattr(storage, "url", None)
     return make_url(url).render_as_string() if url else "the storage"
 
 
-def study_exists(url: str, name: str) -> bool:
-    """Whether `url` (an existing database) holds a study `name`; False for a missing SQLite or journal file."""
+def database_exists(url: str) -> bool:
+    """False only for an SQLite or journal file that does not exist yet (a server database always exists)."""
     path = database_file(resolve_url(url))
+    return path is None or path.exists()
+
+
+def study_exists(url: str, name: str) -> bool:
+    """Whether `url` holds a study `name`; False for a missing SQLite file or one without tables yet
+    (another process is creating it). Reads only."""
+    url = resolve_url(url)
+    path = database_file(url)
     if path is not None and not path.exists():
         return False
-    return name in study_names(open_storage(url))
+    if path is None or make_url(url).get_backend_name() != "sqlite":
+        return name in study_names(open_storage(url))
+    try:
+        with contextlib.closing(_connect_read_only(path)) as connection:
+            tables = {row[0] for row in connection.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            if "studies" not in tables:
+                return False
+            return connection.execute("SELECT 1 FROM studies WHERE study_name = ?", (name,)).fetchone() is not None
+    except sqlite3.DatabaseError as exc:
+        raise InputError(f"--storage: {path} is not a usable SQLite database ({exc})") from None
 
 
 NAME_MAX = 200
