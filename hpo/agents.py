@@ -10,8 +10,11 @@ settings (policy delay, target smoothing, entropy coefficient) are SB3's default
 from __future__ import annotations
 
 import dataclasses
+import pickle
+import zipfile
 from dataclasses import dataclass
 from functools import partial
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -25,8 +28,9 @@ from stable_baselines3.td3.policies import TD3Policy
 from torch import nn
 
 from envs.agent_env import make_agent_env
+from envs.errors import InputError
 from envs.wrappers import SecConfig
-from hpo.schema import buffer_samples
+from hpo.schema import RunSpec, buffer_samples
 
 ALGO_CLASSES: dict[str, type[OffPolicyAlgorithm]] = {"ddpg": DDPG, "td3": TD3, "sac": SAC}
 OPTIMIZERS = {"Adam": torch.optim.Adam, "SGD": torch.optim.SGD, "RMSprop": torch.optim.RMSprop}
@@ -163,5 +167,18 @@ def build_model(config: dict[str, Any], env: gym.Env, *, algo: str, seed: int, t
     )
 
 
-def load_model(path, algo: str, env: gym.Env | None = None, device: str = "cpu") -> OffPolicyAlgorithm:
-    return ALGO_CLASSES[algo].load(path, env=env, device=device)
+def load_model(path: str | Path, spec: RunSpec, *, seed: int = 0, device: str = "cpu") -> OffPolicyAlgorithm:
+    """The trained model saved (SB3's `save`) at `path` by the run `spec` describes.
+
+    SB3's `load` unpickles the file's ":serialized:" entries, which can run code; here the
+    model is rebuilt from `spec` and only the weights are read (torch `weights_only`).
+    InputError if the file is not such a model.
+    """
+    env = make_training_env(spec.benchmark, spec.config, spec.method, spec.steps)
+    model = build_model(spec.config, env, algo=spec.algo, seed=seed, total_steps=spec.steps, device=device)
+    try:
+        model.set_parameters(str(path), exact_match=True, device=device)
+    except (OSError, EOFError, ValueError, KeyError, RuntimeError, pickle.UnpicklingError, zipfile.BadZipFile) as exc:
+        raise InputError(f"{path}: not a model of this run's configuration ({exc.__class__.__name__}: "
+                         f"{str(exc)[:200]})") from None
+    return model

@@ -18,7 +18,7 @@ from envs.agent_env import wrap_for_agent
 from envs.registry import get_test_case
 from envs.testcases import TestCase, TestResult
 from hpo import agents
-from hpo.runs import RunRecord, read_run_record
+from hpo.runs import RunDirectory, RunRecord, read_run_record
 from hpo.schema import RunSpec
 
 
@@ -58,12 +58,11 @@ class Agent:
 
 
 def load_agent(run_dir: str | Path, device: str = "cpu") -> Agent:
-    run_dir = Path(run_dir)
-    record = read_run_record(run_dir)
-    model_path = run_dir / "model.zip"
-    if not model_path.is_file():
-        raise FileNotFoundError(2, "no such file (the run has not finished; resume it first)", str(model_path))
-    return Agent(agents.load_model(model_path, record.algo, device=device), record, run_dir)
+    """The agent of a finished run; InputError for an unfinished or damaged run directory."""
+    run = RunDirectory(run_dir)
+    record = read_run_record(run.path)
+    run.check_finished()
+    return Agent(agents.load_model(run.model_path, record.spec, seed=record.seed, device=device), record, run.path)
 
 
 def evaluate_model(model: OffPolicyAlgorithm, record_or_spec: RunRecord | RunSpec, test_case: TestCase | str,

@@ -26,6 +26,7 @@ configuration; studies/runs/authors_*.yaml hold what the authors' code effective
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Literal
@@ -157,6 +158,16 @@ _FIELDS = [
           "k_start", 0, 100_000, unit="env steps", in_paper=False),
 ]
 FIELDS: dict[str, Field] = {f.name: f for f in _FIELDS}
+
+
+MAX_SEED = 2**32 - 1          # numpy's seeds are 32-bit
+
+
+def check_seed(seed: Any, name: str = "seed") -> int:
+    """A seed in [0, 2**32 - 1] (what numpy and SB3 accept); InputError otherwise."""
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not 0 <= seed <= MAX_SEED:
+        raise InputError(f"{name} = {seed!r} must be an integer in [0, {MAX_SEED}]")
+    return int(seed)
 
 
 def check_choice(name: str, value: Any, choices: tuple[str, ...]) -> str:

@@ -36,7 +36,7 @@ def test_a_record_round_trips_through_config_json(tmp_path):
     (lambda d: d["config"].pop("gamma"), "config lacks 'gamma'"),
     (lambda d: d.update(algo="ppo"), "algo = 'ppo' is not allowed"),
     (lambda d: d["config"].update(tau=5.0), "tau = 5.0 is out of range"),
-    (lambda d: d.update(seed=-1), "seed = -1 must be an integer >= 0"),
+    (lambda d: d.update(seed=-1), "seed = -1 must be an integer in [0, 4294967295]"),
     (lambda d: d.update(torch_threads="two"), "torch_threads = 'two' must be an integer >= 1"),
     (lambda d: d.update(config=[]), "a config must be a mapping"),
 ])

@@ -44,6 +44,11 @@ def reference_run(tmp_path_factory):
     return result, eval_steps
 
 
+def deterministic(curve):
+    """The curve without its wall time (the one column a seed does not fix)."""
+    return curve.drop(columns="wall_s")
+
+
 def hpo_case():
     return get_test_case("grid", "hpo", episodes=2, episode_steps=200)
 
@@ -60,7 +65,9 @@ def test_run_directory_and_eval_callback(reference_run):
     assert {"torch", "stable-baselines3", "gymnasium", "numpy", "optuna"} <= set(record.versions)
     assert record.git_revision
     curve = result.curve
-    assert list(curve["step"]) == list(range(200, STEPS + 1, 200)) and (curve["length"] == 200).all()
+    # 7 finished episodes of 200 steps, then the running one as a partial row
+    assert list(curve["step"]) == [*range(200, STEPS + 1, 200), STEPS]
+    assert list(curve["length"]) == [200] * 7 + [100] and list(curve["partial"]) == [False] * 7 + [True]
     # SEC penalties are on during training and r = (r_task + r_P + r_I)/(1 + kappas) is not r_task
     assert (curve["penalty_p"] < 0).all() and (curve["penalty_i"] < 0).all()
     assert not np.allclose(curve["reward"], curve["reward_task"] * (1 - record.config["gamma"]))
@@ -69,7 +76,7 @@ def test_run_directory_and_eval_callback(reference_run):
 
 
 def test_same_seed_gives_the_identical_curve_and_another_seed_does_not(reference_run):
-    pd.testing.assert_frame_equal(tiny_train().curve, reference_run[0].curve)
+    pd.testing.assert_frame_equal(deterministic(tiny_train().curve), deterministic(reference_run[0].curve))
     other = tiny_train(seed=1, steps=600).curve
     assert not np.allclose(other["reward_task"], reference_run[0].curve["reward_task"][:len(other)])
 
@@ -84,19 +91,19 @@ def test_a_killed_run_resumes_exactly(reference_run, tmp_path):
 
     with pytest.raises(Killed):
         tiny_train(tmp_path, checkpoint_every=500, eval_callback=kill, eval_every=100)
-    assert (tmp_path / "checkpoint" / "replay_buffer.pkl").is_file()
+    assert (tmp_path / "checkpoint" / "replay_buffer.npz").is_file()
     with pytest.raises(InputError, match="already holds a training run"):
         tiny_train(tmp_path)
     with pytest.raises(InputError, match="different seed=0"):
         tiny_train(tmp_path, seed=5, resume=True)
     resumed = tiny_train(tmp_path, checkpoint_every=500, resume=True)
     reference = reference_run[0]
-    pd.testing.assert_frame_equal(resumed.curve, reference.curve)
+    pd.testing.assert_frame_equal(deterministic(resumed.curve), deterministic(reference.curve))
     for a, b in zip(resumed.model.policy.state_dict().values(), reference.model.policy.state_dict().values()):
         assert torch.equal(a, b)
 
 
-def test_resume_without_a_picklable_env_starts_a_fresh_episode_at_the_global_step(tmp_path):
+def test_resume_without_a_capturable_env_state_starts_a_fresh_episode_at_the_global_step(tmp_path):
     def make_env_unpicklable_then_die(model, step):
         model.get_env().envs[0].unwrapped.lock = threading.Lock()
         if step >= 600:
@@ -108,7 +115,8 @@ def test_resume_without_a_picklable_env_starts_a_fresh_episode_at_the_global_ste
     resumed = tiny_train(tmp_path, steps=1000, checkpoint_every=500, resume=True)
     sec = resumed.model.get_env().envs[0].get_wrapper_attr("training_step")
     assert sec == resumed.model.num_timesteps == 1000     # the penalty schedule got the global step
-    assert resumed.curve["step"].iloc[-1] == 900           # fresh episode from 500: 500 + 2 x 200
+    finished = resumed.curve[~resumed.curve["partial"]]
+    assert finished["step"].iloc[-1] == 900                # fresh episode from 500: 500 + 2 x 200
 
 
 def test_save_load_evaluate_gives_the_identical_metric(reference_run):
@@ -127,9 +135,12 @@ def test_save_load_evaluate_gives_the_identical_metric(reference_run):
 
 
 def test_leaky_relu_slopes_and_actor_init_scaling_survive_save_load(tmp_path):
+    def spec(weight_scale, bias_scale):
+        return tiny_spec(steps=1000, actor_weight_scale=weight_scale, actor_bias_scale=bias_scale,
+                         actor_slope=0.3, critic_slope=0.01)
+
     def build(weight_scale, bias_scale):
-        config = schema.validate(dict(TINY, actor_weight_scale=weight_scale, actor_bias_scale=bias_scale,
-                                      actor_slope=0.3, critic_slope=0.01), "sec-ddpg")
+        config = spec(weight_scale, bias_scale).config
         env = agents.make_training_env("grid", config, "sec-ddpg", total_steps=1000)
         return agents.build_model(config, env, algo="ddpg", seed=7, total_steps=1000)
 
@@ -143,7 +154,8 @@ def test_leaky_relu_slopes_and_actor_init_scaling_survive_save_load(tmp_path):
     for a, b in zip(scaled.policy.actor.parameters(), scaled.policy.actor_target.parameters()):
         assert torch.equal(a, b)
     scaled.save(tmp_path / "m.zip")
-    loaded = agents.load_model(tmp_path / "m.zip", "ddpg")
+    # a different init (seed), so equal weights below were read from the file
+    loaded = agents.load_model(tmp_path / "m.zip", spec(1e-3, 0.1), seed=8)
 
     def slopes(module):
         return {m.negative_slope for m in module.modules() if isinstance(m, torch.nn.LeakyReLU)}
