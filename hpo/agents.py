@@ -179,6 +179,10 @@ def load_model(path: str | Path, spec: RunSpec, *, seed: int = 0, device: str = 
     try:
         model.set_parameters(str(path), exact_match=True, device=device)
     except (OSError, EOFError, ValueError, KeyError, RuntimeError, pickle.UnpicklingError, zipfile.BadZipFile) as exc:
-        raise InputError(f"{path}: not a model of this run's configuration ({exc.__class__.__name__}: "
-                         f"{str(exc)[:200]})") from None
+        raise InputError(f"{path}: not a model of this run's configuration ({error_summary(exc)})") from None
     return model
+
+
+def error_summary(exc: BaseException, limit: int = 200) -> str:
+    """'Type: message' on one line and at most `limit` characters (torch's errors span lines)."""
+    return f"{exc.__class__.__name__}: {' '.join(str(exc).split())}"[:limit]

@@ -387,7 +387,7 @@ class RunDirectory:
         except (OSError, EOFError, ValueError, KeyError, TypeError, RuntimeError, IndexError,
                 pickle.UnpicklingError, zipfile.BadZipFile) as exc:
             # json.JSONDecodeError is a ValueError
-            raise InputError(f"{ckpt}: damaged checkpoint ({exc.__class__.__name__}: {str(exc)[:200]}); "
+            raise InputError(f"{ckpt}: damaged checkpoint ({agents.error_summary(exc)}); "
                              f"delete it to restart the run") from None
         state["noise"] = None if model.action_noise is None else model.action_noise.noise_prev.copy()
         return model, state

@@ -16,6 +16,7 @@ Run file (YAML; studies/runs/: paper_*, authors_*, small_*.yaml; every key optio
     method: sec-ddpg         # sec-ddpg | ddpg
     algo: ddpg               # ddpg | td3 | sac
     steps: 5000000           # training budget N (env steps)
+    seed: 3                  # optional: the run's seed (`train --seed` overrides it)
     config:                  # schema fields; the rest keep their defaults (the paper's best)
       critic_layers: 2
       critic_neurons: 64
@@ -319,13 +320,19 @@ class RunSpec:
         self.config = validate(self.config, self.method, self.algo)
 
 
-RUN_FILE_KEYS = ("benchmark", "method", "algo", "steps", "config")
+RUN_FILE_KEYS = ("benchmark", "method", "algo", "steps", "seed", "config")
 
 
 def read_run_file(path: str | Path, **overrides: Any) -> RunSpec:
-    """A run file (see the module docstring) with `overrides` (non-None values) applied on top.
+    """The RunSpec of a run file (see the module docstring) with `overrides` applied on top."""
+    return load_run_file(path, **overrides)[0]
 
-    `overrides["config"]` is merged into the file's config rather than replacing it.
+
+def load_run_file(path: str | Path, **overrides: Any) -> tuple[RunSpec, int | None]:
+    """(RunSpec, seed or None) of a run file with `overrides` (non-None values) applied on top.
+
+    `overrides["config"]` is merged into the file's config rather than replacing it. The seed
+    is the file's optional `seed` (a study's best trial is re-trained with its own seed).
     """
     import yaml
 
@@ -344,11 +351,12 @@ def read_run_file(path: str | Path, **overrides: Any) -> RunSpec:
     config = data.get("config") or {}
     if not isinstance(config, dict):
         raise InputError(f"{path}: config must be a mapping of hyperparameters")
-    spec = {k: v for k, v in data.items() if k != "config"}
+    spec = {k: v for k, v in data.items() if k not in ("config", "seed")}
     spec.update({k: v for k, v in overrides.items() if v is not None and k != "config"})
     config = {**config, **(overrides.get("config") or {})}
     try:
-        return RunSpec(**spec, config=config)
+        seed = None if data.get("seed") is None else check_seed(data["seed"])
+        return RunSpec(**spec, config=config), seed
     except InputError as exc:
         raise InputError(f"{path}: {exc}") from None
 

@@ -19,11 +19,12 @@ def register(subparsers) -> None:
                + help_table(),
         formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--benchmark", choices=benchmark_names(), help="benchmark (default: the file's, else grid)")
-    parser.add_argument("--config", default="paper", metavar="paper|FILE",
-                        help="'paper' or a run file (YAML) (default: paper)")
+    parser.add_argument("--config", metavar="paper|FILE",
+                        help="'paper' or a run file (YAML) (default: paper; with --resume: the run's own)")
     parser.add_argument("--method", choices=METHODS, help="default: the file's, else sec-ddpg")
     parser.add_argument("--algo", choices=ALGOS, help="SB3 algorithm (default: the file's, else ddpg)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of everything random (default: 0)")
+    parser.add_argument("--seed", type=int, help="seed of everything random, in [0, 2**32 - 1] "
+                                                 "(default: the file's, else 0)")
     parser.add_argument("--steps", type=int, help=f"training budget N in env steps (default: the file's, "
                                                   f"else the paper's {PAPER_STEPS:g})")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
@@ -31,12 +32,19 @@ def register(subparsers) -> None:
     parser.add_argument("--out", metavar="DIR",
                         help="run directory (default: runs/BENCHMARK-METHOD-ALGO-seedS)")
     parser.add_argument("--resume", action="store_true",
-                        help="continue the run in --out from its last checkpoint (same options as before)")
+                        help="continue the run in --out from its last checkpoint; its configuration, seed "
+                             "and budget are read from DIR/config.json (options that contradict them are refused)")
     parser.add_argument("--checkpoint-every", type=int, metavar="STEPS",
                         help="checkpoint interval in env steps (default: N/20, at least 10000)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default: 1)")
-    parser.add_argument("--device", default="cpu", help="torch device (default: cpu)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--eval-every", type=int, metavar="STEPS",
+                        help="score the deterministic policy on --eval-testcase every STEPS env steps "
+                             "(written to DIR/eval.csv)")
+    parser.add_argument("--eval-testcase", metavar="NAME", help="test case of --eval-every (e.g. steady-state)")
+    parser.add_argument("--tensorboard", metavar="DIR", help="also log to TensorBoard in DIR (SB3's logger)")
+    parser.add_argument("--threads", type=int, help="torch threads (default: 1; with --resume: the run's)")
+    parser.add_argument("--device", help="torch device: cpu, cuda or cuda:N (default: cpu; with --resume: the run's)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar (there is none unless "
+                                                                   "stderr is a terminal)")
     parser.set_defaults(func=run)
 
 
@@ -51,27 +59,72 @@ def parse_overrides(pairs: list[str]) -> dict[str, str]:
     return out
 
 
+def new_run(args: argparse.Namespace, flags: dict, config: dict) -> tuple:
+    """(spec, seed) of a run from --config (paper or a run file) and the flags on top."""
+    from hpo.schema import RunSpec, load_run_file
+
+    if args.config in (None, "paper"):
+        spec, file_seed = RunSpec(**flags, config=config), None
+    else:
+        spec, file_seed = load_run_file(args.config, **flags, config=config)
+    seed = args.seed if args.seed is not None else file_seed if file_seed is not None else 0
+    return spec, seed
+
+
+def resumed_run(record, out, flags: dict, config: dict, seed: int | None) -> tuple:
+    """(spec, seed) of the run stored in `out`; InputError for a flag that contradicts it."""
+    from hpo.schema import RunSpec
+
+    given = {**flags, "seed": seed} if seed is not None else flags
+    for key, value in given.items():
+        if getattr(record, key) != value:
+            raise InputError(f"--resume: {out} was started with {key}={getattr(record, key)!r}, not {value!r}; "
+                             f"drop --{key} or choose another --out")
+    # --set values are checked against the stored config by train() (the same run or an error)
+    spec = RunSpec(record.benchmark, record.method, record.algo, record.steps, {**record.config, **config})
+    return spec, record.seed
+
+
 def run(args: argparse.Namespace) -> int:
+    import sys
     from pathlib import Path
 
-    from hpo.runs import run_id
-    from hpo.schema import RunSpec, read_run_file
+    from envs.registry import get_test_case
+    from hpo.runs import read_run_record, run_id
+    from hpo.schema import check_seed
     from hpo.training import train
 
-    overrides = dict(benchmark=args.benchmark, method=args.method, algo=args.algo, steps=args.steps,
-                     config=parse_overrides(args.set))
-    if args.config == "paper":
-        spec = RunSpec(**{k: v for k, v in overrides.items() if v is not None})
+    flags = {k: v for k, v in dict(benchmark=args.benchmark, method=args.method, algo=args.algo,
+                                   steps=args.steps).items() if v is not None}
+    config = parse_overrides(args.set)
+    out = Path(args.out) if args.out else None
+    record = None
+    if args.resume and out is not None and (out / "config.json").is_file() and args.config is None:
+        record = read_run_record(out)
+        spec, seed = resumed_run(record, out, flags, config, args.seed)
     else:
-        spec = read_run_file(args.config, **overrides)
+        spec, seed = new_run(args, flags, config)
+    seed = check_seed(seed, "--seed")
+    out = out or Path("runs") / run_id(spec, seed)
+    if (args.eval_every is None) != (args.eval_testcase is None):
+        raise InputError("--eval-every and --eval-testcase go together")
+    if args.eval_every is not None and args.eval_every < 1:
+        raise InputError(f"--eval-every = {args.eval_every} must be >= 1")
+    eval_case = get_test_case(spec.benchmark, args.eval_testcase) if args.eval_testcase else None
     if args.checkpoint_every is not None and args.checkpoint_every < 1:
         raise InputError(f"--checkpoint-every = {args.checkpoint_every} must be >= 1")
-    if args.threads < 1:
-        raise InputError(f"--threads = {args.threads} must be >= 1")
-    out = Path(args.out or Path("runs") / run_id(spec, args.seed))
-    result = train(spec, seed=args.seed, out_dir=out, progress=not args.no_progress, resume=args.resume,
-                   checkpoint_every=args.checkpoint_every, torch_threads=args.threads, device=args.device)
-    last = result.curve["reward_task"].iloc[-1] if len(result.curve) else float("nan")
-    print(f"trained {spec.benchmark} {spec.method} ({spec.algo}) seed {args.seed} for {spec.steps} steps "
-          f"-> {out}; last episode's task reward {last:.5f}")
+    threads = args.threads if args.threads is not None else record.torch_threads if record else 1
+    device = args.device if args.device is not None else record.device if record else "cpu"
+    if threads < 1:
+        raise InputError(f"--threads = {threads} must be >= 1")
+    if spec.steps < spec.config["episode_steps"]:
+        print(f"sec-hpo: warning: --steps {spec.steps} is shorter than one episode (episode_steps = "
+              f"{spec.config['episode_steps']}); the curve will hold one unfinished episode", file=sys.stderr)
+    result = train(spec, seed=seed, out_dir=out, progress=not args.no_progress and sys.stderr.isatty(),
+                   resume=args.resume, checkpoint_every=args.checkpoint_every, torch_threads=threads, device=device,
+                   eval_every=args.eval_every, eval_test_case=eval_case, tensorboard_dir=args.tensorboard)
+    last = result.curve.iloc[-1]
+    episode = f"unfinished episode ({last['length']} steps)" if last["partial"] else "episode"
+    print(f"trained {spec.benchmark} {spec.method} ({spec.algo}) seed {seed} for {spec.steps} steps "
+          f"-> {out}; last {episode}'s task reward {last['reward_task']:.5f}")
     return 0

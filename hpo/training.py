@@ -125,6 +125,8 @@ class LearningCurve(BaseCallback):
         self._length += 1
         if self.locals["dones"][0]:
             self.rows.append(self._row(partial=False))
+            for key in ("reward", "reward_task", "kappa_p", "kappa_i"):     # for --tensorboard
+                self.model.logger.record(f"curve/{key}", self.rows[-1][key])
             self._sums, self._length = dict.fromkeys(self._SUMMED, 0.0), 0
         return True
 
@@ -351,6 +353,7 @@ def train(spec: RunSpec, *, seed: int, out_dir: str | Path | None = None, progre
                     evaluations.append({"step": step, "mean_reward": result.mean_reward,
                                         "mean_reward_noise_free": result.mean_reward_noise_free,
                                         "rms_error": result.rms_error, "wall_s": round(wall_s(), 3)})
+                    model.logger.record("eval/mean_reward", result.mean_reward)
                 if eval_callback is not None:
                     eval_callback(model, step)
 
