@@ -120,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
     if spec.steps < spec.config["episode_steps"]:
         print(f"sec-hpo: warning: --steps {spec.steps} is shorter than one episode (episode_steps = "
               f"{spec.config['episode_steps']}); the curve will hold one unfinished episode", file=sys.stderr)
-    result = train(spec, seed=seed, out_dir=out, progress=not args.no_progress and sys.stderr.isatty(),
+    result = train(spec, seed=seed, out_dir=out, progress=not args.no_progress,
                    resume=args.resume, checkpoint_every=args.checkpoint_every, torch_threads=threads, device=device,
                    eval_every=args.eval_every, eval_test_case=eval_case, tensorboard_dir=args.tensorboard)
     last = result.curve.iloc[-1]

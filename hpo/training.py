@@ -253,7 +253,12 @@ def quiet_logger(tensorboard_dir: str | Path | None = None) -> Logger:
     with `tensorboard_dir`, SB3's TensorBoard output there."""
     if tensorboard_dir is None:
         return Logger(folder=None, output_formats=[])
-    return configure(str(tensorboard_dir), ["tensorboard"])
+    if Path(tensorboard_dir).exists() and not Path(tensorboard_dir).is_dir():
+        raise InputError(f"--tensorboard {tensorboard_dir}: exists and is not a directory")
+    try:
+        return configure(str(tensorboard_dir), ["tensorboard"])
+    except OSError as exc:
+        raise InputError(f"--tensorboard {tensorboard_dir}: cannot write there ({exc.strerror or exc})") from None
 
 
 def train(spec: RunSpec, *, seed: int, out_dir: str | Path | None = None, progress: bool = True,
@@ -264,7 +269,8 @@ def train(spec: RunSpec, *, seed: int, out_dir: str | Path | None = None, progre
 
     Every `eval_every` steps (between updates) `eval_callback(model, step)` runs, which may raise
     (e.g. optuna.TrialPruned, it propagates), and the deterministic policy is scored on
-    `eval_test_case` (rows of EVAL_COLUMNS, in the run directory's eval.csv).
+    `eval_test_case` (rows of EVAL_COLUMNS, in the run directory's eval.csv). The progress bar
+    is drawn only on a terminal.
     With `out_dir`, the run directory of hpo.runs is written, under its lock;
     `checkpoint_every` defaults to steps // 20 (at least 10 000). `resume=True` continues the
     run in `out_dir` from its checkpoint (or returns it if finished, or starts it if it has
@@ -286,6 +292,7 @@ def train(spec: RunSpec, *, seed: int, out_dir: str | Path | None = None, progre
     if run is not None:
         run.check_writable()
     torch.set_num_threads(torch_threads)
+    logger = quiet_logger(tensorboard_dir)
 
     with run.lock() if run is not None else contextlib.nullcontext():
         restored = None
@@ -306,7 +313,7 @@ def train(spec: RunSpec, *, seed: int, out_dir: str | Path | None = None, progre
             state = None
         else:
             model, state = restored
-        model.set_logger(quiet_logger(tensorboard_dir))
+        model.set_logger(logger)
 
         start_step, start_time = model.num_timesteps, time.perf_counter()
         wall_before = 0.0 if state is None else state["wall_s"]
@@ -340,12 +347,6 @@ def train(spec: RunSpec, *, seed: int, out_dir: str | Path | None = None, progre
             if eval_test_case is not None:
                 run.write_evaluations(pd.DataFrame(evaluations, columns=list(EVAL_COLUMNS)))
 
-        if run is not None:
-            def checkpoint(step: int) -> None:
-                run.save_checkpoint(model, {**curve.state(), "evaluations": evaluations}, round(wall_s(), 3))
-                write_progress(curve.frame(), finished=False)
-
-            callbacks.append(Every(checkpoint_every or max(10_000, spec.steps // 20), checkpoint))
         if periodic:
             def evaluate(step: int) -> None:
                 if eval_test_case is not None:
@@ -358,7 +359,14 @@ def train(spec: RunSpec, *, seed: int, out_dir: str | Path | None = None, progre
                     eval_callback(model, step)
 
             callbacks.append(Every(eval_every, evaluate))
-        if progress:
+        if run is not None:
+            # after the evaluation of the same step, which a resumed run does not repeat
+            def checkpoint(step: int) -> None:
+                run.save_checkpoint(model, {**curve.state(), "evaluations": evaluations}, round(wall_s(), 3))
+                write_progress(curve.frame(), finished=False)
+
+            callbacks.append(Every(checkpoint_every or max(10_000, spec.steps // 20), checkpoint))
+        if progress and sys.stderr.isatty():     # carriage-return floods in logs otherwise
             callbacks.append(ProgressBar(spec.steps, run_id(spec, seed)))
 
         if model.num_timesteps < spec.steps:
