@@ -1,13 +1,15 @@
 """`sec-hpo`: one CLI, a subcommand per job. Each command module exposes `register(subparsers)`
 and keeps heavy imports (torch, SB3, optuna) inside its handler so `--help` stays fast.
 
-Bad input (InputError, a missing file, malformed YAML) becomes one line on stderr and exit code 2.
+Bad input (InputError, a missing file, malformed YAML) becomes one line on stderr and exit code 2;
+a warning is one line too.
 """
 from __future__ import annotations
 
 import argparse
 import importlib
 import sys
+import warnings
 
 from envs.errors import InputError
 
@@ -26,10 +28,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"sec-hpo: warning: {message}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        with warnings.catch_warnings():
+            warnings.showwarning = _one_line_warning
+            return int(args.func(args) or 0)
     except InputError as exc:
         print(f"sec-hpo: error: {exc}", file=sys.stderr)
         return 2

@@ -117,9 +117,6 @@ def run(args: argparse.Namespace) -> int:
     device = args.device if args.device is not None else record.device if record else "cpu"
     if threads < 1:
         raise InputError(f"--threads = {threads} must be >= 1")
-    if spec.steps < spec.config["episode_steps"]:
-        print(f"sec-hpo: warning: --steps {spec.steps} is shorter than one episode (episode_steps = "
-              f"{spec.config['episode_steps']}); the curve will hold one unfinished episode", file=sys.stderr)
     result = train(spec, seed=seed, out_dir=out, progress=not args.no_progress,
                    resume=args.resume, checkpoint_every=args.checkpoint_every, torch_threads=threads, device=device,
                    eval_every=args.eval_every, eval_test_case=eval_case, tensorboard_dir=args.tensorboard)

@@ -12,6 +12,7 @@ import contextlib
 import math
 import sys
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -253,8 +254,6 @@ def quiet_logger(tensorboard_dir: str | Path | None = None) -> Logger:
     with `tensorboard_dir`, SB3's TensorBoard output there."""
     if tensorboard_dir is None:
         return Logger(folder=None, output_formats=[])
-    if Path(tensorboard_dir).exists() and not Path(tensorboard_dir).is_dir():
-        raise InputError(f"--tensorboard {tensorboard_dir}: exists and is not a directory")
     try:
         return configure(str(tensorboard_dir), ["tensorboard"])
     except OSError as exc:
@@ -291,8 +290,9 @@ def train(spec: RunSpec, *, seed: int, out_dir: str | Path | None = None, progre
     run = RunDirectory(out_dir) if out_dir is not None else None
     if run is not None:
         run.check_writable()
+    if tensorboard_dir is not None and Path(tensorboard_dir).exists() and not Path(tensorboard_dir).is_dir():
+        raise InputError(f"--tensorboard {tensorboard_dir}: exists and is not a directory")
     torch.set_num_threads(torch_threads)
-    logger = quiet_logger(tensorboard_dir)
 
     with run.lock() if run is not None else contextlib.nullcontext():
         restored = None
@@ -313,7 +313,7 @@ def train(spec: RunSpec, *, seed: int, out_dir: str | Path | None = None, progre
             state = None
         else:
             model, state = restored
-        model.set_logger(logger)
+        model.set_logger(quiet_logger(tensorboard_dir))
 
         start_step, start_time = model.num_timesteps, time.perf_counter()
         wall_before = 0.0 if state is None else state["wall_s"]
@@ -370,6 +370,9 @@ def train(spec: RunSpec, *, seed: int, out_dir: str | Path | None = None, progre
             callbacks.append(ProgressBar(spec.steps, run_id(spec, seed)))
 
         if model.num_timesteps < spec.steps:
+            if spec.steps < spec.config["episode_steps"]:
+                warnings.warn(f"steps = {spec.steps} is shorter than one episode (episode_steps = "
+                              f"{spec.config['episode_steps']}); the curve will hold one unfinished episode")
             try:
                 model.learn(total_timesteps=spec.steps - model.num_timesteps, callback=CallbackList(callbacks),
                             reset_num_timesteps=state is None)

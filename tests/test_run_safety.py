@@ -103,7 +103,7 @@ def test_a_budget_shorter_than_one_episode_warns_and_records_the_unfinished_epis
     assert main(["train", "--config", str(run_file(tmp_path, steps=150)), "--out", str(out), "--no-progress"]) == 0
     captured = capsys.readouterr()
     assert captured.err.strip().splitlines() == [
-        "sec-hpo: warning: --steps 150 is shorter than one episode (episode_steps = 200); "
+        "sec-hpo: warning: steps = 150 is shorter than one episode (episode_steps = 200); "
         "the curve will hold one unfinished episode"]
     assert "nan" not in captured.out and "unfinished episode (150 steps)" in captured.out
     curve = pd.read_csv(out / "curve.csv")
