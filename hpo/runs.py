@@ -297,6 +297,12 @@ class RunDirectory:
     def save_checkpoint(self, model: OffPolicyAlgorithm, curve_state: dict[str, Any], wall_s: float) -> None:
         """Weights, replay buffer and the rest of the state (JSON, npz, torch tensors: nothing
         pickled), written aside and then swapped in."""
+        try:
+            self._write_checkpoint(model, curve_state, wall_s)
+        except OSError as exc:
+            raise InputError(f"--out {self.path}: cannot write the checkpoint ({exc.strerror or exc})") from None
+
+    def _write_checkpoint(self, model: OffPolicyAlgorithm, curve_state: dict[str, Any], wall_s: float) -> None:
         tmp, final, old = (self.path / name for name in ("checkpoint.tmp", "checkpoint", "checkpoint.old"))
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir()

@@ -135,6 +135,23 @@ def test_periodic_evaluation_and_the_curve_columns(tmp_path):
     assert any(p.name.startswith("events.out.tfevents") for p in (tmp_path / "tb").iterdir())
 
 
+def test_a_killed_run_with_evaluations_resumes_to_the_same_eval_csv(tmp_path):
+    case = get_test_case("grid", "hpo", episodes=1, episode_steps=50)
+
+    def kill(model, step):
+        if step >= 400:
+            raise KeyboardInterrupt
+
+    options = dict(seed=0, progress=False, checkpoint_every=300, eval_every=100, eval_test_case=case)
+    train(tiny_spec(600), out_dir=tmp_path / "whole", **options)
+    with pytest.raises(KeyboardInterrupt):
+        train(tiny_spec(600), out_dir=tmp_path / "killed", eval_callback=kill, **options)
+    train(tiny_spec(600), out_dir=tmp_path / "killed", resume=True, **options)
+    whole, resumed = (pd.read_csv(tmp_path / name / "eval.csv").drop(columns="wall_s") for name in ("whole", "killed"))
+    assert list(whole["step"]) == [100, 200, 300, 400, 500]
+    pd.testing.assert_frame_equal(resumed, whole)
+
+
 # --- item 4: the run file's seed ---------------------------------------------------------------
 
 def test_a_run_file_seed_is_the_default_and_seed_overrides_it(tmp_path):
