@@ -68,15 +68,25 @@ class Benchmark:
     def test_case_names(self) -> tuple[str, ...]:
         return tuple(self.test_cases)
 
-    def test_case(self, name: str, **options: Any) -> TestCase:
-        """The test case `name`, built with `options` (InputError for an unknown name or option)."""
+    def _factory(self, name: str) -> Callable[..., TestCase]:
         table = {**self.test_cases, **self.option_test_cases}
         if name not in table:
             raise InputError(f"unknown {self.name} test case {name!r}; choose one of {', '.join(table)}")
-        factory = resolve(table[name])
+        return resolve(table[name])
+
+    def test_case_options(self, name: str) -> tuple[str, ...]:
+        """The option names test case `name` takes."""
+        return tuple(inspect.signature(self._factory(name)).parameters)
+
+    def test_case(self, name: str, **options: Any) -> TestCase:
+        """The test case `name`, built with `options` (InputError for an unknown name or option)."""
+        factory = self._factory(name)
         try:
             inspect.signature(factory).bind(**options)
         except TypeError as exc:
             allowed = ", ".join(inspect.signature(factory).parameters) or "none"
             raise InputError(f"{self.name} test case {name!r}: {exc} (options: {allowed})") from None
-        return factory(**options)
+        try:
+            return factory(**options)
+        except InputError as exc:
+            raise InputError(f"{self.name} test case {name!r}: {exc}") from None

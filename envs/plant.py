@@ -3,7 +3,9 @@
 A plant env is a gymnasium env with a 1-d Box action (normalised, the box is the actuator limit
 unless the env says otherwise through `saturate`) and a 1-d observation that ENDS with the
 tracked outputs y (`n_tracked` values, a class attribute) followed by their references y*
-(`n_tracked` values), normalised alike. Per step, `info` carries:
+(`n_tracked` values), normalised alike. It says its sampling period `ts_s` [s], its episode
+length `episode_steps` and whether its measurements carry noise (`has_measurement_noise`; without
+noise, the noise-free metric is the task metric and reports leave it out). Per step, `info` carries:
   reward_task        the gamma = 0 task reward on the measured signals (the paper's metric);
   reward_noise_free  the same reward on the true signals (equal to reward_task without noise);
   tracking_error     the true error y* - y in physical units (V, A), one value per tracked axis.

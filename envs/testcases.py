@@ -13,14 +13,28 @@ units, over the same scored steps. The test cases themselves live in the benchma
 """
 from __future__ import annotations
 
+import array
+import csv
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Sequence, TextIO
 
 import gymnasium as gym
 import numpy as np
 import pandas as pd
+from tqdm import tqdm
+
+from envs.errors import InputError
+
+# bounds of the count options of test cases (episodes, episode_steps, steps)
+MAX_EPISODES = 100_000
+MAX_STEPS = 100_000_000          # 10 000 s of plant time at ts = 1e-4 s
 
 
+def check_count(name: str, value: Any, minimum: int, maximum: int) -> int:
+    """A test-case count option as an int in [minimum, maximum]; InputError naming it otherwise."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not minimum <= value <= maximum:
+        raise InputError(f"{name} = {value!r} must be an integer in [{minimum}, {maximum}]")
+    return int(value)
 
 class ScoredBlocks:
     """A metric: the mean over scored blocks of the mean per-step reward in each block."""
@@ -72,13 +86,59 @@ class TestResult:
     offset: dict[str, float]            # per axis: mean over blocks of |mean true error| [V or A]
     window_rewards: dict[str, float] = field(default_factory=dict)
     trace: pd.DataFrame | None = None
+    # False where the plant measures exactly: mean_reward_noise_free then repeats mean_reward, and
+    # the summary, the printed tables and the trace leave it out
+    measurement_noise: bool = True
 
     def summary(self) -> dict[str, Any]:
-        out = {"test_case": self.test_case, "mean_reward": self.mean_reward,
-               "mean_reward_noise_free": self.mean_reward_noise_free, "rms_error": self.rms_error}
+        out = {"test_case": self.test_case, "mean_reward": self.mean_reward}
+        if self.measurement_noise:
+            out["mean_reward_noise_free"] = self.mean_reward_noise_free
+        out["rms_error"] = self.rms_error
         out.update({f"offset_{axis}": value for axis, value in self.offset.items()})
         out.update({f"window_{name}": value for name, value in self.window_rewards.items()})
         return out
+
+
+class TraceFrame:
+    """Trace rows kept in memory; `close()` gives them as a DataFrame (short test cases, tests)."""
+
+    def __init__(self):
+        self.rows: list[dict[str, float]] = []
+
+    def add(self, row: dict[str, float]) -> None:
+        self.rows.append(row)
+
+    def close(self) -> pd.DataFrame:
+        return pd.DataFrame(self.rows)
+
+
+class TraceCsv:
+    """Trace rows streamed to the CSV `file`, `chunk_rows` at a time, so memory does not grow with
+    the episode (a 10-million-step profile would need ~30 GB as a DataFrame). The file equals what
+    `TraceFrame`'s DataFrame gives with `to_csv(index=False)`."""
+
+    def __init__(self, file: TextIO, chunk_rows: int = 10_000):
+        self.file, self.chunk_rows = file, chunk_rows
+        self.rows: list[dict[str, float]] = []
+        self.writer: csv.DictWriter | None = None
+
+    def add(self, row: dict[str, float]) -> None:
+        self.rows.append(row)
+        if len(self.rows) >= self.chunk_rows:
+            self.flush()
+
+    def flush(self) -> None:
+        if self.writer is None:
+            self.writer = csv.DictWriter(self.file, fieldnames=list(self.rows[0]), lineterminator="\n")
+            self.writer.writeheader()
+        self.writer.writerows(self.rows)
+        self.rows.clear()
+        self.file.flush()
+
+    def close(self) -> None:
+        if self.rows:
+            self.flush()
 
 
 @dataclass
@@ -100,47 +160,63 @@ class TestCase:
     windows: dict[str, tuple[int, int]] = field(default_factory=dict)
     description: str = ""
 
-    def run(self, controller: Callable, trace: bool = False) -> TestResult:
+    def run(self, controller: Callable, trace: bool | TraceCsv = False, progress: bool = False) -> TestResult:
+        """Score `controller`. `trace`: True keeps the time series in `result.trace` (a DataFrame),
+        a `TraceCsv` streams it to its file. `progress`: a progress bar over the steps, shown only
+        when stderr is a terminal."""
         if hasattr(controller, "predict") and not callable(controller):
             model = controller
             controller = lambda obs: model.predict(obs, deterministic=True)[0]  # noqa: E731
         env = self.make_env()
+        plant = env.unwrapped
         wrap = getattr(controller, "wrap_env", None)
         if wrap is not None:
             env = wrap(env)
         reset = getattr(controller, "reset", None)
-        rewards, noise_free, errors, rows = [], [], [], []
+        sink = TraceFrame() if trace is True else trace or None
+        # flat float buffers: 40 bytes per step for the metrics, not a Python object per value
+        rewards, noise_free, errors, lengths = array.array("d"), array.array("d"), array.array("d"), []
+        bar = tqdm(total=len(self.episode_seeds) * plant.episode_steps, desc=f"{self.benchmark} {self.name}",
+                   unit="step", disable=None if progress else True, mininterval=0.5)
         for episode, seed in enumerate(self.episode_seeds):
             obs, info = env.reset(seed=int(seed))
             if reset is not None:
                 reset()
-            episode_rewards, episode_noise_free, episode_errors = [], [], []
-            done = False
+            step, done = 0, False
             while not done:
                 action = np.asarray(controller(obs), dtype=float)
                 if not np.all(np.isfinite(action)):
                     raise FloatingPointError(f"{self.name}: controller returned a non-finite action {action}")
                 obs, _, terminated, truncated, info = env.step(action)
                 done = terminated or truncated
-                episode_rewards.append(info["reward_task"])
-                episode_noise_free.append(info["reward_noise_free"])
-                episode_errors.append(info["tracking_error"])
-                if trace:
-                    rows.append(flatten_signals(info, episode=episode, step=len(episode_rewards), action=action))
-            rewards.append(np.array(episode_rewards))
-            noise_free.append(np.array(episode_noise_free))
-            errors.append(np.array(episode_errors))
-        first = rewards[0]
-        windows = {name: float(first[a:b].mean()) for name, (a, b) in self.windows.items()}
-        rms_error, offset = control_metrics(errors, self.metric, self.tracked_axes)
+                step += 1
+                rewards.append(info["reward_task"])
+                noise_free.append(info["reward_noise_free"])
+                errors.extend(np.asarray(info["tracking_error"], dtype=float).tolist())
+                if sink is not None:
+                    if not plant.has_measurement_noise:
+                        info = {key: value for key, value in info.items() if key != "reward_noise_free"}
+                    sink.add(flatten_signals(info, episode=episode, step=step, time_s=step * plant.ts_s,
+                                             action=action))
+                bar.update()
+            lengths.append(step)
+        bar.close()
+        frame = sink.close() if sink is not None else None
+        bounds = np.cumsum([0, *lengths])
+        per_episode = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
+        rewards, noise_free = np.frombuffer(rewards), np.frombuffer(noise_free)
+        errors = np.frombuffer(errors).reshape(len(rewards), -1)
+        windows = {name: float(rewards[per_episode[0]][a:b].mean()) for name, (a, b) in self.windows.items()}
+        rms_error, offset = control_metrics([errors[e] for e in per_episode], self.metric, self.tracked_axes)
         return TestResult(
             test_case=self.name,
-            mean_reward=float(np.mean([self.metric(r) for r in rewards])),
-            mean_reward_noise_free=float(np.mean([self.metric(r) for r in noise_free])),
+            mean_reward=float(np.mean([self.metric(rewards[e]) for e in per_episode])),
+            mean_reward_noise_free=float(np.mean([self.metric(noise_free[e]) for e in per_episode])),
             rms_error=rms_error,
             offset=offset,
             window_rewards=windows,
-            trace=pd.DataFrame(rows) if trace else None,
+            trace=frame if trace is True else None,
+            measurement_noise=bool(plant.has_measurement_noise),
         )
 
 
@@ -148,24 +224,27 @@ _FRAME_LABELS = {"_dq0": "dq0", "_abc": "abc", "_dq": "dq"}
 
 
 def flatten_signals(info: dict, **extra: Any) -> dict[str, float]:
-    """One trace row: scalars as they are, vectors as one column per component.
+    """One trace row: integers as they are, other scalars as floats, vectors as one column per component.
 
     A vector named *_dq0, *_abc or *_dq gets the component letters (v_dq0 -> v_d, v_q, v_0);
     others get an index (action -> action_0, action_1, ...).
     """
     row: dict[str, float] = {}
     for key, value in {**extra, **info}.items():
-        array = np.asarray(value, dtype=float)
-        if array.ndim == 0:
-            row[key] = float(array)
+        if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+            row[key] = int(value)   # counters (episode, step) stay integers in the CSV
             continue
-        labels = [str(j) for j in range(array.size)]
+        values = np.asarray(value, dtype=float)
+        if values.ndim == 0:
+            row[key] = float(values)
+            continue
+        labels = [str(j) for j in range(values.size)]
         stem = key
         for suffix, letters in _FRAME_LABELS.items():
-            if key.endswith(suffix) and array.size == len(letters):
+            if key.endswith(suffix) and values.size == len(letters):
                 stem, labels = key[: -len(suffix)], list(letters)
                 break
-        for label, component in zip(labels, array.ravel()):
+        for label, component in zip(labels, values.ravel()):
             row[f"{stem}_{label}"] = float(component)
     return row
 

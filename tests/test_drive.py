@@ -220,7 +220,7 @@ def test_control_metrics_match_the_trace(pi_reference_changes):
 
 def test_cli_drive_json(capsys):
     assert main(["evaluate", "--env", "drive", "--controller", "pi", "--testcase", "steady-state", "--json"]) == 0
-    result = json.loads(capsys.readouterr().out)
+    result = json.loads(capsys.readouterr().out)[0]
     assert result["test_case"] == "steady-state" and -1e-4 < result["mean_reward"] < 0
 
 

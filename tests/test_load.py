@@ -44,8 +44,8 @@ def test_profile_load_replays_and_holds_last_value():
 
 
 @pytest.mark.parametrize("content, message", [
-    ("step,r_load_ohm\n0,10\n1,-3\n", "finite value > 0"),
-    ("step,r_load_ohm\n0,10\n1,nan\n", "finite value > 0"),
+    ("step,r_load_ohm\n0,10\n1,-3\n", "finite value >= 0.01 Ohm"),
+    ("step,r_load_ohm\n0,10\n1,nan\n", "finite value >= 0.01 Ohm"),
     ("step,resistance\n0,10\n", "expected columns"),
     ("step,r_load_ohm\n0,10\n2,10\n", "without gaps"),
     ("step,r_load_ohm\n", "no rows"),

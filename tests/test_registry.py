@@ -21,6 +21,8 @@ class LagPlant(gym.Env):
     """First-order lag y+ = (y + u) / 2 towards a constant reference, following the plant contract."""
 
     n_tracked = 1
+    ts_s = 0.5
+    has_measurement_noise = False
 
     def __init__(self, episode_steps: int = 20, reward_gamma: float = 0.0):
         self.episode_steps, self.reward_gamma = episode_steps, reward_gamma
@@ -70,7 +72,7 @@ def test_a_third_benchmark_is_listed_and_run_by_evaluate(lag_registered, capsys)
     help_text = capsys.readouterr().out
     assert "{grid,drive,lag}" in help_text and "lag: hold" in help_text
     assert main(["evaluate", "--benchmark", "lag", "--testcase", "hold", "--json"]) == 0
-    result = json.loads(capsys.readouterr().out)
+    result = json.loads(capsys.readouterr().out)[0]
     # constant u = 1/2 from y = 0: y_k = (1 - 2^-k)/2, so the error after step k is 2^-(k+1)
     errors = 0.5 ** (np.arange(1, 21) + 1)
     assert result["mean_reward"] == pytest.approx(-errors.mean())

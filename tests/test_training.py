@@ -212,7 +212,7 @@ def test_cli_train_then_evaluate_the_agent(tmp_path, capsys):
     assert (record.method, record.seed, record.steps, record.config["tau"]) == ("ddpg", 2, 400, 0.01)
     capsys.readouterr()
     assert main(["evaluate", "--agent", str(out), "--testcase", "steady-state", "--json"]) == 0
-    printed = json.loads(capsys.readouterr().out)
+    (printed,) = json.loads(capsys.readouterr().out)
     assert printed["mean_reward"] == evaluate_agent(out, "steady-state").mean_reward
 
 

@@ -18,7 +18,7 @@ import pandas as pd
 from envs.data import package_data
 from envs.drive.env import DriveEnv, check_references
 from envs.errors import InputError
-from envs.testcases import BlockMetric, TestCase
+from envs.testcases import MAX_EPISODES, MAX_STEPS, BlockMetric, TestCase, check_count
 
 TRACKED_AXES = ("i_d", "i_q")
 
@@ -135,6 +135,8 @@ def reference_changes() -> TestCase:
 
 
 def hpo_objective(episodes: int = 20, episode_steps: int = 1000) -> TestCase:
+    episodes = check_count("episodes", episodes, 1, MAX_EPISODES)
+    episode_steps = check_count("episode_steps", episode_steps, 1, MAX_STEPS)
     return TestCase("hpo", "drive", TRACKED_AXES,
                     lambda: DriveEnv(episode_steps=episode_steps, random_references=True, observation_dtype=np.float64),
                     [HPO_SEED + j for j in range(episodes)],

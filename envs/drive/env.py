@@ -201,6 +201,7 @@ class DriveEnv(gym.Env):
 
     metadata = {"render_modes": []}
     n_tracked = 2
+    has_measurement_noise = False
 
     def __init__(self, episode_steps: int = 1000, reward_gamma: float = 0.0, random_references: bool = True,
                  references: np.ndarray | None = None, block_steps: int = 500, solver: Solver = "dopri5",
@@ -211,6 +212,7 @@ class DriveEnv(gym.Env):
             raise InputError("DriveEnv needs either random_references=True or a reference schedule "
                              "(references=(n, 2) array), not both or neither")
         self.params = params
+        self.ts_s = params.ts_s
         self.episode_steps = int(episode_steps)
         self.reward_gamma = reward_gamma
         self.references = CurrentReferenceGenerator(references, block_steps)

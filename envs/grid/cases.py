@@ -7,7 +7,8 @@ import pandas as pd
 from envs.data import package_data
 from envs.grid.env import GridEnv
 from envs.grid.load import LoadProcess, ProfileLoad, read_load_profile
-from envs.testcases import BlockMetric, TestCase
+from envs.errors import InputError
+from envs.testcases import MAX_EPISODES, MAX_STEPS, BlockMetric, TestCase, check_count
 
 TRACKED_AXES = ("v_d", "v_q", "v_0")
 
@@ -26,9 +27,11 @@ LOAD_STEP_WINDOWS = {
 }
 
 
-def profile_env(r_load_ohm: np.ndarray) -> GridEnv:
-    """One episode over a load profile from the zero state, noise on, no resets."""
-    return GridEnv(load=ProfileLoad(r_load_ohm), episode_steps=len(r_load_ohm), random_initial_state=False)
+def profile_env(r_load_ohm: np.ndarray, episode_steps: int | None = None) -> GridEnv:
+    """One episode over a load profile from the zero state, noise on, no resets; `episode_steps`
+    (default: the profile's length) holds the last value beyond the profile's end."""
+    return GridEnv(load=ProfileLoad(r_load_ohm), episode_steps=episode_steps or len(r_load_ohm),
+                   random_initial_state=False)
 
 
 def steady_state_loads() -> np.ndarray:
@@ -49,18 +52,27 @@ def load_steps() -> TestCase:
 
 
 def validation(steps: int = 100_000) -> TestCase:
+    steps = check_count("steps", steps, 1, MAX_STEPS)
     loads = LoadProcess().sample_profile(steps, seed=VALIDATION_SEED)
     return TestCase("validation", "grid", TRACKED_AXES, lambda: profile_env(loads), [VALIDATION_SEED],
                     description=f"{steps / 1e4:g} s of the random load process, no resets, from zero")
 
 
 def hpo_objective(episodes: int = 100, episode_steps: int = 1000) -> TestCase:
+    episodes = check_count("episodes", episodes, 1, MAX_EPISODES)
+    episode_steps = check_count("episode_steps", episode_steps, 1, MAX_STEPS)
     return TestCase("hpo", "grid", TRACKED_AXES, lambda: GridEnv(episode_steps=episode_steps, random_initial_state=True),
                     [HPO_SEED + j for j in range(episodes)],
                     description=f"{episodes} episodes x {episode_steps} steps of the random load process, random initial state")
 
 
-def user_profile(path: str) -> TestCase:
+def user_profile(path: str, episode_steps: int | None = None) -> TestCase:
     loads = read_load_profile(path)
-    return TestCase("profile", "grid", TRACKED_AXES, lambda: profile_env(loads), [LOAD_STEPS_SEED],
-                    description=f"user load profile {path}, one episode from zero")
+    steps = len(loads) if episode_steps is None else check_count("episode_steps", episode_steps, 2, MAX_STEPS)
+    if steps < 2:
+        # found when a one-row profile scored the same for 0.01 Ohm and 1e300 Ohm
+        raise InputError(f"load profile {path}: 1 row is a one-step episode, which scores the same for any load "
+                         "and any controller (it starts from zero and the dead time holds the first action back "
+                         "one step); give more rows, or episode_steps=N to hold the value for N steps")
+    return TestCase("profile", "grid", TRACKED_AXES, lambda: profile_env(loads, steps), [LOAD_STEPS_SEED],
+                    description=f"user load profile {path} ({len(loads)} rows, {steps} steps), one episode from zero")

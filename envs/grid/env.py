@@ -48,12 +48,17 @@ class GridEnv(gym.Env):
         self.random_initial_state = random_initial_state
         self.reward_gamma = reward_gamma
         self.noise = noise
+        self.ts_s = params.ts_s
         self.plant = GridPlant(params)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(9,), dtype=np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
         self._omega_ts = 2.0 * math.pi * params.f_hz * params.ts_s
         self.v_ref_dq0 = np.array([params.v_nom, 0.0, 0.0])
         self._reset_state()
+
+    @property
+    def has_measurement_noise(self) -> bool:
+        return self.noise
 
     def _reset_state(self) -> None:
         self.steps = 0

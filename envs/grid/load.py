@@ -105,16 +105,23 @@ class ConstantLoad(ProfileLoad):
         super().__init__(np.array([r_load_ohm]))
 
 
+# The plant's closed-form ZOH (envs.grid.plant) needs cosh(q ts) with q ~ 1 / (2 R C): it overflows
+# below about 7.1e-3 Ohm (measured; |q ts| > 710) and matches scipy's expm to 1e-12 down to there.
+# 0.01 Ohm (a short circuit for a 120 V inverter) keeps a margin; no upper limit is needed (1e308 Ohm works).
+MIN_LOAD_OHM = 0.01
+
+
 def check_resistances(r_load_ohm: np.ndarray | float, what: str) -> None:
-    if isinstance(r_load_ohm, float) and math.isfinite(r_load_ohm) and r_load_ohm > 0.0:
+    if isinstance(r_load_ohm, float) and MIN_LOAD_OHM <= r_load_ohm < math.inf:
         return  # the per-step hot path
     values = np.asarray(r_load_ohm, dtype=float)
     if values.size == 0:
         raise InputError(f"{what}: no resistance values")
-    bad = ~np.isfinite(values) | (values <= 0.0)
+    bad = ~np.isfinite(values) | (values < MIN_LOAD_OHM)
     if bad.any():
         first = values.ravel()[np.flatnonzero(bad.ravel())[0]]
-        raise InputError(f"{what}: load resistance must be a finite value > 0 Ohm, got {first}")
+        raise InputError(f"{what}: load resistance must be a finite value >= {MIN_LOAD_OHM} Ohm "
+                         f"(the plant's closed form overflows below ~0.007 Ohm), got {first}")
 
 
 def read_load_profile(path: str | Path) -> np.ndarray:
