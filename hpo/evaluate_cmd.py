@@ -14,8 +14,7 @@ def register(subparsers) -> None:
         description="Run controllers (the baseline PI and/or trained agents) on fixed, seeded test cases and "
                     "print one table: the paper's metric (mean per-step task reward, gamma = 0), the same "
                     "metric on the noise-free signals (where the plant has measurement noise) and the control "
-                    "metrics (RMS tracking error, offset per axis, in V or A), one row per controller and test case.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                    "metrics (RMS tracking error, offset per axis, in V or A), one row per controller and test case.")
     names = benchmark_names()
     parser.add_argument("--benchmark", "--env", dest="benchmark", choices=names,
                         help=f"benchmark (default: the agents' benchmark, else {names[0]})")
@@ -30,9 +29,10 @@ def register(subparsers) -> None:
                              + "; ".join(f"{name}: {', '.join(get_benchmark(name).test_case_names())}"
                                          for name in names))
     parser.add_argument("--option", metavar="NAME=VALUE", action="append", default=[],
-                        help="a test-case option, as a study's objective.options passes it, for every test case "
-                             "of the call; repeatable, numbers are read as numbers. E.g. hpo: --option episodes=2 "
-                             "--option episode_steps=500; grid validation: steps; a load profile: episode_steps")
+                        help="a test-case option, as a study's objective.options passes it, to each test case "
+                             "of the call that takes it; repeatable, numbers are read as numbers. E.g. hpo: "
+                             "--option episodes=2 --option episode_steps=500; grid validation: steps; a load "
+                             "profile: episode_steps")
     parser.add_argument("--load-profile", metavar="FILE.csv",
                         help="also run a user load profile (columns step,r_load_ohm; "
                              f"for {', '.join(name for name in names if 'profile' in get_benchmark(name).option_test_cases)})")

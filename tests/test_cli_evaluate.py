@@ -118,3 +118,117 @@ def test_options_reach_the_test_case_as_a_study_passes_them(tmp_path, capsys):
     assert {key: hpo[key] for key in expected} == expected
     assert steady["mean_reward"] == get_test_case("grid", "steady-state").run(GridCascadePI()).mean_reward
 
+
+
+def test_trace_is_streamed_to_disk_and_equals_the_in_memory_trace(tmp_path):
+    """--trace writes rows in chunks as the run goes (bounded memory on a 10-million-step profile);
+    the file is the in-memory trace's CSV."""
+    from envs.grid.pi import GridCascadePI
+    from envs.registry import get_test_case
+    from envs.testcases import TraceCsv
+
+    case = get_test_case("grid", "hpo", episodes=2, episode_steps=1500)
+    pi, lines_seen = GridCascadePI(), []
+    path = tmp_path / "trace.csv"
+
+    def watching_pi(obs):
+        lines_seen.append(path.read_text().count("\n") if path.exists() else 0)
+        return pi(obs)
+    watching_pi.reset = pi.reset
+    with open(path, "w", newline="") as file:
+        streamed = case.run(watching_pi, trace=TraceCsv(file, chunk_rows=500))
+    in_memory = case.run(GridCascadePI(), trace=True)
+    assert streamed.trace is None and streamed.summary() == in_memory.summary()
+    assert path.read_text() == in_memory.trace.to_csv(index=False)
+    # during the run the file grew chunk by chunk: header + 500 rows after 500 steps, and so on
+    assert sorted(set(lines_seen)) == [0] + [1 + 500 * k for k in range(1, 6)]
+
+
+def test_progress_bar_only_on_a_terminal(tmp_path):
+    import fcntl
+    import os
+    import pty
+    import struct
+    import termios
+
+    args = [sys.executable, "-m", "hpo.cli", "evaluate", "--testcase", "hpo", "--option", "episodes=2",
+            "--option", "episode_steps=2000"]
+    piped = subprocess.run(args, capture_output=True, text=True)
+    assert piped.returncode == 0 and piped.stderr == ""            # no progress bar in logs
+    main_fd, terminal_fd = pty.openpty()
+    # a real terminal's size (a fresh pty is 0 x 0, where tqdm hides every bar)
+    fcntl.ioctl(terminal_fd, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 80, 0, 0))
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=terminal_fd)
+    os.close(terminal_fd)
+    output = b""
+    while True:
+        try:
+            chunk = os.read(main_fd, 4096)
+        except OSError:
+            break
+        if not chunk:
+            break
+        output += chunk
+    assert proc.wait() == 0
+    os.close(main_fd)
+    assert b"grid hpo" in output and b"4000/4000" in output
+
+
+TINY_AGENT = {"actor_layers": 1, "actor_neurons": 16, "critic_layers": 1, "critic_neurons": 16,
+              "episode_steps": 100, "batch_size": 16, "learning_starts": 50}
+
+
+@pytest.fixture(scope="module")
+def agent_dirs(tmp_path_factory):
+    from hpo import schema
+    from hpo.training import train
+
+    root = tmp_path_factory.mktemp("agents")
+    dirs = {}
+    for benchmark, method in [("grid", "sec-ddpg"), ("grid", "ddpg"), ("drive", "ddpg")]:
+        spec = schema.RunSpec(benchmark, method, "ddpg", 200, dict(TINY_AGENT))
+        dirs[benchmark, method] = train(spec, seed=1, out_dir=root / f"{benchmark}-{method}", progress=False).out_dir
+    return dirs
+
+
+@pytest.mark.slow
+def test_several_agents_and_the_pi_in_one_table(agent_dirs, tmp_path, capsys):
+    from hpo.evaluation import evaluate_agent
+    from envs.registry import get_benchmark
+
+    sec, ddpg = agent_dirs["grid", "sec-ddpg"], agent_dirs["grid", "ddpg"]
+    profile = tmp_path / "profile.csv"
+    pd.DataFrame({"step": range(300), "r_load_ohm": [100.0] * 150 + [20.0] * 150}).to_csv(profile, index=False)
+    options = ["--option", "episodes=2", "--option", "episode_steps=200"]     # the profile takes episode_steps
+    out = tmp_path / "table.csv"
+    assert main(["evaluate", "--agent", str(sec), "--agent", str(ddpg), "--controller", "pi", "--testcase", "hpo",
+                 "--load-profile", str(profile), *options, "--json", "--out", str(out)]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [(row["controller"], row["test_case"]) for row in rows] == [
+        (f"sec-ddpg {sec}", "hpo"), (f"sec-ddpg {sec}", "profile"),
+        (f"ddpg {ddpg}", "hpo"), (f"ddpg {ddpg}", "profile"), ("pi", "hpo"), ("pi", "profile")]
+    grid = get_benchmark("grid")
+    hpo_case = grid.test_case("hpo", episodes=2, episode_steps=200)
+    profile_case = grid.test_case("profile", path=str(profile), episode_steps=200)
+    assert rows[0]["mean_reward"] == evaluate_agent(sec, hpo_case).mean_reward
+    assert rows[3]["mean_reward"] == evaluate_agent(ddpg, profile_case).mean_reward
+    assert rows[4]["mean_reward"] == hpo_case.run(grid.baseline()).mean_reward
+    pd.testing.assert_frame_equal(pd.read_csv(out), pd.DataFrame(rows))
+    # the Markdown table: one row per controller and test case
+    assert main(["evaluate", "--agent", str(sec), "--agent", str(ddpg), "--testcase", "hpo", *options]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 4 and lines[0].startswith("| controller") and "nan" not in "".join(lines)
+
+
+@pytest.mark.slow
+def test_agents_of_two_benchmarks_are_refused(agent_dirs, tmp_path, capsys):
+    grid, drive = agent_dirs["grid", "ddpg"], agent_dirs["drive", "ddpg"]
+    out = tmp_path / "table.md"
+    for args, message in [
+        (["--agent", str(grid), "--agent", str(drive)], f"--agent {drive}: a drive agent; this call evaluates grid"),
+        (["--benchmark", "drive", "--agent", str(grid)], f"--agent {grid}: a grid agent; this call evaluates drive"),
+    ]:
+        assert main(["evaluate", *args, "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1
+        assert not out.exists()

@@ -214,14 +214,19 @@ def test_control_metrics_match_the_trace(pi_reference_changes):
     error = trace[["i_ref_d", "i_ref_q"]].to_numpy() - trace[["i_d", "i_q"]].to_numpy()
     assert result.rms_error == pytest.approx(np.sqrt(np.mean(error**2)))
     assert result.offset == pytest.approx({"i_d": abs(error[:, 0].mean()), "i_q": abs(error[:, 1].mean())})
-    # no measurement noise on the drive: the noise-free reward is the task reward
-    np.testing.assert_array_equal(trace["reward_noise_free"], trace["reward_task"])
+    # no measurement noise on the drive: no noise-free column or metric that repeats the task reward
+    assert "reward_noise_free" not in trace.columns and "mean_reward_noise_free" not in result.summary()
+    assert not result.measurement_noise and result.mean_reward_noise_free == result.mean_reward
 
 
 def test_cli_drive_json(capsys):
     assert main(["evaluate", "--env", "drive", "--controller", "pi", "--testcase", "steady-state", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)[0]
     assert result["test_case"] == "steady-state" and -1e-4 < result["mean_reward"] < 0
+    assert "mean_reward_noise_free" not in result
+    assert main(["evaluate", "--benchmark", "drive", "--testcase", "steady-state"]) == 0
+    header = capsys.readouterr().out.splitlines()[0]
+    assert "mean_reward" in header and "noise_free" not in header and "nan" not in header
 
 
 @pytest.mark.parametrize("make, message", [

@@ -41,9 +41,9 @@ def test_plant_matches_tight_ode_solution_over_10000_steps():
     assert err_v <= 1e-6 and err_i <= 1e-7, (err_v, err_i)
 
 
-@pytest.mark.parametrize("r_load_ohm", [0.05, 14.0, 57.3, 200.0, 1e4])
+@pytest.mark.parametrize("r_load_ohm", [0.01, 0.05, 14.0, 57.3, 200.0, 1e4, 1e300])
 def test_discretisation_equals_matrix_exponential(r_load_ohm):
-    # 0.05 Ohm is overdamped (real eigenvalues), the others oscillate
+    # 0.01 Ohm (the lowest allowed) and 0.05 Ohm are overdamped (real eigenvalues), the others oscillate
     L, C, rc = P.inductance_h, P.capacitance_f, P.r_capacitor_ohm
     r = r_load_ohm
     a = np.array([[-(P.r_filter_ohm + r * rc / (r + rc)) / L, -r / ((r + rc) * L)],
@@ -86,7 +86,7 @@ def test_steady_state_gain_matches_dc_circuit():
     np.testing.assert_allclose(v, expected, rtol=1e-6)
 
 
-@pytest.mark.parametrize("bad", [0.0, -5.0, float("nan"), float("inf")])
+@pytest.mark.parametrize("bad", [0.0, -5.0, float("nan"), float("inf"), 1e-5, 0.0099])
 def test_plant_rejects_bad_resistance(bad):
     plant = GridPlant(P)
     plant.reset()
@@ -94,6 +94,14 @@ def test_plant_rejects_bad_resistance(bad):
         plant.step(np.zeros(3), bad)
     with pytest.raises(InputError, match="load resistance"):
         plant.step(np.zeros(3), np.array([10.0, bad, 10.0]))
+
+
+def test_closed_form_overflows_just_below_the_lowest_allowed_resistance():
+    """Why the bound is where it is: unchecked, cosh(q ts) overflows at 0.007 Ohm (cmath raises,
+    numpy gives non-finite entries), while 0.01 Ohm is exact (test above)."""
+    with pytest.raises(OverflowError):
+        _zoh_coefficients(0.007, P, cmath)
+    assert not np.isfinite(zoh_discretise(0.007)[0]).all()
 
 
 def test_park_transform_of_balanced_sinusoid_is_constant():

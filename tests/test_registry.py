@@ -1,6 +1,7 @@
 """The benchmark registry: a third benchmark is its own object plus one registry entry; the CLI
 lists and runs it. Listing the benchmarks imports no simulator."""
 import json
+import re
 import subprocess
 import sys
 
@@ -69,7 +70,7 @@ def lag_registered(monkeypatch):
 def test_a_third_benchmark_is_listed_and_run_by_evaluate(lag_registered, capsys):
     with pytest.raises(SystemExit):
         main(["evaluate", "--help"])
-    help_text = capsys.readouterr().out
+    help_text = " ".join(capsys.readouterr().out.split())
     assert "{grid,drive,lag}" in help_text and "lag: hold" in help_text
     assert main(["evaluate", "--benchmark", "lag", "--testcase", "hold", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)[0]
@@ -97,3 +98,20 @@ def test_listing_benchmarks_and_their_test_cases_imports_no_simulator():
             "print(sorted(m for m in ('gym_electric_motor', 'torch', 'envs.drive.env', 'envs.grid.env') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+@pytest.mark.parametrize("benchmark, case, options, message", [
+    ("grid", "hpo", {"episodes": 0}, "episodes = 0 must be an integer in [1, 100000]"),
+    ("grid", "hpo", {"episode_steps": -5}, "episode_steps = -5 must be an integer in [1, 100000000]"),
+    ("grid", "hpo", {"episodes": 2.5}, "episodes = 2.5 must be"),
+    ("grid", "hpo", {"episodes": "3"}, "episodes = '3' must be"),
+    ("grid", "hpo", {"episodes": True}, "episodes = True must be"),
+    ("grid", "validation", {"steps": 0}, "steps = 0 must be an integer in [1, 100000000]"),
+    ("grid", "validation", {"steps": 10**9}, "steps = 1000000000 must be"),
+    ("drive", "hpo", {"episodes": 0}, "episodes = 0 must be an integer in [1, 100000]"),
+    ("drive", "hpo", {"episode_steps": 1.0}, "episode_steps = 1.0 must be"),
+])
+def test_test_case_counts_are_checked_when_the_test_case_is_built(benchmark, case, options, message):
+    """Before anything runs (a study with such options fails at load): the builder refuses them."""
+    with pytest.raises(InputError, match=re.escape(f"{benchmark} test case {case!r}: {message}")):
+        registry.get_test_case(benchmark, case, **options)
