@@ -36,6 +36,7 @@ def check_count(name: str, value: Any, minimum: int, maximum: int) -> int:
         raise InputError(f"{name} = {value!r} must be an integer in [{minimum}, {maximum}]")
     return int(value)
 
+
 class ScoredBlocks:
     """A metric: the mean over scored blocks of the mean per-step reward in each block."""
 
