@@ -45,6 +45,10 @@ def main(argv: list[str] | None = None) -> int:
     except FileNotFoundError as exc:
         print(f"sec-hpo: error: {exc.filename or exc}: no such file", file=sys.stderr)
         return 2
+    except FloatingPointError as exc:
+        # a controller or agent that diverges is not bad input, but it is one line, not a traceback
+        print(f"sec-hpo: error: diverged: {str(exc)[:300]}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("sec-hpo: interrupted", file=sys.stderr)
         return 130
