@@ -7,9 +7,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 
 from envs.errors import InputError
+
+WORD_MAX = 200          # longest word (a value, a path) an error line shows in full
+LINE_MAX = 1000         # longest error line
 
 # command modules, in the order `sec-hpo --help` lists them
 COMMANDS = ("hpo.train_cmd", "hpo.evaluate_cmd", "hpo.study_cmd", "hpo.demo_cmd")
@@ -20,10 +24,34 @@ def build_parser() -> argparse.ArgumentParser:
         prog="sec-hpo",
         description="Steady-state error compensation (SEC) for RL control: the grid and drive benchmarks, "
                     "agent training and evaluation, Optuna HPO studies. Run `sec-hpo COMMAND --help` for details.")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module in COMMANDS:
         importlib.import_module(module).register(subparsers)
     return parser
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        return version("sec-hpo")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
+def shorten(message: str) -> str:
+    """`message` on one line, every word longer than WORD_MAX cut in the middle, at most LINE_MAX
+    characters: a value read from a file can be megabytes long."""
+    def cut(match: re.Match) -> str:
+        word = match.group(0)
+        return f"{word[:WORD_MAX // 2]}...[{len(word)} characters]...{word[-20:]}"
+    message = re.sub(rf"\S{{{WORD_MAX + 1},}}", cut, " ".join(message.split()))
+    return message if len(message) <= LINE_MAX else f"{message[:LINE_MAX - 40]}...[{len(message)} characters]"
+
+
+def error(message: str) -> None:
+    """The one error line of the CLI."""
+    print(f"sec-hpo: error: {shorten(message)}", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -31,10 +59,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except InputError as exc:
-        print(f"sec-hpo: error: {exc}", file=sys.stderr)
+        error(str(exc))
         return 2
     except FileNotFoundError as exc:
-        print(f"sec-hpo: error: {exc.filename or exc}: no such file", file=sys.stderr)
+        error(f"{exc.filename or exc}: no such file")
         return 2
     except KeyboardInterrupt:
         print("sec-hpo: interrupted", file=sys.stderr)

@@ -2,7 +2,8 @@
 (nothing else touches optuna's storage objects or their private parts).
 
 The storage URL is the only thing that changes between a laptop and a cluster. The default is
-an SQLite file in the working directory; `postgresql://user@host/db` works unchanged.
+the environment variable SEC_HPO_STORAGE if set, else an SQLite file in the working directory;
+`postgresql://user@host/db` works unchanged.
 
 SQLite is put in WAL mode (readers never block the writer; the mode is stored in the file) and
 every connection waits up to `BUSY_TIMEOUT_S` for a lock and syncs at WAL checkpoints only
@@ -34,6 +35,7 @@ from sqlalchemy.engine import make_url
 from envs.errors import InputError
 
 DEFAULT_FILE = "sec_hpo.db"
+URL_ENV = "SEC_HPO_STORAGE"       # the default storage URL of every command that takes --storage
 BUSY_TIMEOUT_S = 30.0
 RETRY_ATTEMPTS = 10
 RETRY_BASE_S = 0.02          # first backoff; doubles per attempt (jittered), about 20 s in all
@@ -47,11 +49,14 @@ def default_url() -> str:
 
 
 def resolve_url(url: str | None) -> str:
-    """The absolute form of a storage URL (None = the default file in the working directory).
+    """The absolute form of a storage URL (None = $SEC_HPO_STORAGE, else the default file in the
+    working directory).
 
     A relative SQLite path is anchored at the working directory, so worker processes and a later
     `resume` from elsewhere open the same file.
     """
+    if url is None:
+        url = os.environ.get(URL_ENV) or None
     if url is None:
         return default_url()
     try:
@@ -112,6 +117,15 @@ def is_schema_race(exc: BaseException | None) -> bool:
     return False
 
 
+def damage_of(exc: BaseException | None) -> str | None:
+    """SQLite's words when `exc` (or what it wraps) says the file is damaged or not a database."""
+    while exc is not None:
+        if getattr(exc, "sqlite_errorname", None) in ("SQLITE_CORRUPT", "SQLITE_NOTADB"):
+            return str(exc)
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
 def retry_locked(call: Callable[..., T], *args: Any, retry_if: Callable[[BaseException], bool] = is_locked_error,
                  **kwargs: Any) -> T:
     """`call(*args, **kwargs)`, retried with jittered exponential backoff while `retry_if(error)`
@@ -136,7 +150,14 @@ class RetryingRDBStorage(RDBStorage):
 def _retrying(method: Callable[..., T]) -> Callable[..., T]:
     @functools.wraps(method)
     def call(self, *args, **kwargs):
-        return retry_locked(method, self, *args, **kwargs)
+        try:
+            return retry_locked(method, self, *args, **kwargs)
+        except (sqlalchemy.exc.SQLAlchemyError, optuna.exceptions.StorageInternalError) as exc:
+            # a file damaged past its header opens fine and fails at the first query that reads the damage
+            damage = damage_of(exc)
+            if damage is None:
+                raise
+            raise InputError(f"--storage: {_where(self)} is damaged ({damage}); restore it from a copy") from None
     return call
 
 
@@ -156,7 +177,16 @@ def _sqlite_pragmas(connection: sqlite3.Connection, record) -> None:
 
 
 def _connect_read_only(path: Path) -> sqlite3.Connection:
-    return sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=BUSY_TIMEOUT_S, check_same_thread=False)
+    """A connection that writes nothing, not even SQLite's -wal/-shm files beside the database.
+
+    A WAL database whose -wal file exists has a writer (or the commits of one that was killed)
+    whose recent commits live in that file: read it through the shared memory (mode=ro). Without
+    a -wal file everything is in the database file, which is read as is (immutable=1); mode=ro
+    would create -wal/-shm files, and fails where the directory is read-only.
+    """
+    wal = path.with_name(path.name + "-wal")
+    mode = "mode=ro" if wal.exists() else "immutable=1"
+    return sqlite3.connect(f"file:{path}?{mode}", uri=True, timeout=BUSY_TIMEOUT_S, check_same_thread=False)
 
 
 def open_storage(url: str | None = None, *, create: bool = False, heartbeat_s: int | None = None,
@@ -165,8 +195,8 @@ def open_storage(url: str | None = None, *, create: bool = False, heartbeat_s: i
 
     `create=False` refuses a missing SQLite file instead of making an empty one. `heartbeat_s`
     and `grace_s` set optuna's trial heartbeat (hpo.lease.LeasePolicy.storage_options).
-    `read_only=True` (status, export) opens an SQLite file without writing to it, so it works on
-    a read-only file or mount.
+    `read_only=True` (status, export, list, trials) opens an SQLite file without writing to it,
+    so it works on a read-only file or mount.
     """
     url = resolve_url(url)
     path = sqlite_path(url)

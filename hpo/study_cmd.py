@@ -1,23 +1,28 @@
-"""`sec-hpo study`: launch, resume, inspect and export Optuna studies (hpo.studies).
+"""`sec-hpo study`: launch, resume, list, inspect and export Optuna studies (hpo.studies).
 
-Every subcommand takes --storage URL (default: an SQLite file sec_hpo.db in the working
-directory); the same database opens in optuna-dashboard (`optuna-dashboard sqlite:///sec_hpo.db`).
+Every subcommand takes --storage URL (default: $SEC_HPO_STORAGE, else an SQLite file sec_hpo.db
+in the working directory); the same database opens in optuna-dashboard
+(`optuna-dashboard sqlite:///sec_hpo.db`).
 """
 from __future__ import annotations
 
 import argparse
 import sys
 
-STORAGE_HELP = "database URL, e.g. sqlite:///study.db or postgresql://user@host/db (default: sqlite:///sec_hpo.db " \
-               "in the working directory)"
+STORAGE_HELP = "database URL, e.g. sqlite:///study.db or postgresql://user@host/db (default: the environment " \
+               "variable SEC_HPO_STORAGE if set, else sqlite:///sec_hpo.db in the working directory)"
+PARAMS_NOTE = "Agent studies sample lr_decay_duration (the decay's length as a fraction of the steps left after " \
+              "lr_decay_start) and final_lr_ratio (final_learning_rate / learning_rate) in place of the run " \
+              "file's lr_decay_end and final_learning_rate, so that every sampled range is fixed; trial params " \
+              "(params_*) use the sampled names, run files and the config_* columns of export the fields'."
 
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
-        "study", help="hyperparameter studies: launch, resume, status, export, best",
+        "study", help="hyperparameter studies: launch, resume, list, status, trials, export, best",
         description="Optuna studies over the DDPG + SEC hyperparameters (or the grid PI's gains), run by "
                     "parallel worker processes on one database. A study is defined by a YAML file under "
-                    "studies/search/ (format: README, 'Study definition files').")
+                    "studies/search/ (format: README, 'Study definition files'). " + PARAMS_NOTE)
     commands = parser.add_subparsers(dest="study_command", metavar="SUBCOMMAND", required=True)
 
     launch = commands.add_parser("launch", help="create a study from a definition file and run it",
@@ -42,12 +47,26 @@ def register(subparsers) -> None:
     resume.add_argument("--force", action="store_true", help="adopt a changed definition")
     resume.set_defaults(func=run_resume)
 
+    listing = commands.add_parser("list", help="every study of the storage: benchmark, method, budget, trials "
+                                               "per state, best value")
+    listing.set_defaults(func=run_list)
+
     status = commands.add_parser("status", help="trial counts, best trial, running and stale trials")
     status.add_argument("name", help="study name")
     status.set_defaults(func=run_status)
 
-    export = commands.add_parser("export", help="write the trials table (params, values, intermediate values, "
-                                                "seeds, durations)")
+    trials = commands.add_parser("trials", help="the best complete trials: value, seed, state, params",
+                                 description="The K complete trials of highest value, best first. " + PARAMS_NOTE)
+    trials.add_argument("name", help="study name")
+    trials.add_argument("--top", type=int, default=10, metavar="K", help="how many trials (default: 10)")
+    trials.set_defaults(func=run_trials)
+
+    export = commands.add_parser("export", help="write the trials table (params, resolved config, values, "
+                                                "intermediate values, seeds, durations)",
+                                 description="One row per trial: state, value, seed, durations, retry origin, "
+                                             "params_* (as sampled), config_* (every setting the trial ran "
+                                             "with, fixed and default ones included, by the run file's names), "
+                                             "attr_* (user attrs) and step_* (intermediate values). " + PARAMS_NOTE)
     export.add_argument("name", help="study name")
     export.add_argument("--format", required=True, choices=("csv", "parquet"), help="file format")
     export.add_argument("--out", help="output file (default: NAME_trials.FORMAT)")
@@ -60,7 +79,7 @@ def register(subparsers) -> None:
     best.add_argument("--out", required=True, metavar="config.yaml", help="output file")
     best.set_defaults(func=run_best)
 
-    for sub in (launch, resume, status, export, best):
+    for sub in (launch, resume, listing, status, trials, export, best):
         sub.add_argument("--storage", metavar="URL", help=STORAGE_HELP)
 
 
@@ -113,6 +132,20 @@ def run_resume(args: argparse.Namespace) -> int:
 def run_status(args: argparse.Namespace) -> int:
     from hpo import studies
     print(studies.status(args.name, storage_url=args.storage).text())
+    return 0
+
+
+def run_list(args: argparse.Namespace) -> int:
+    from hpo import studies
+    summaries = studies.list_studies(storage_url=args.storage)
+    print("\n".join(summary.line() for summary in summaries) if summaries else "no studies")
+    return 0
+
+
+def run_trials(args: argparse.Namespace) -> int:
+    from hpo import studies
+    trials = studies.top_trials(args.name, args.top, storage_url=args.storage)
+    print(studies.trials_text(trials) if trials else f"study {args.name} has no complete trial yet")
     return 0
 
 

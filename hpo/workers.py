@@ -96,10 +96,12 @@ class StopSignals:
 
 # --- the pool ---------------------------------------------------------------------------------
 
-def run_pool(target: Callable[[Worker], None], seeds: Sequence[int], *, name: str = "worker") -> None:
+def run_pool(target: Callable[[Worker], None], seeds: Sequence[int], *, name: str = "worker",
+             while_waiting: Callable[[], None] | None = None) -> None:
     """Run `target(Worker(i, seeds[i]))` in one spawned process per seed, until all have exited.
 
     `target` must be picklable (a module-level function or a functools.partial of one).
+    `while_waiting()` is called about once a second while the workers run (progress reports).
     Raises WorkerError when a worker stopped on a code error (the others are stopped first) and
     Interrupted when this process got SIGTERM/SIGINT (forwarded to the workers, which end their
     trials as failed). A worker killed by a signal (SIGKILL, OOM) is logged; its trial is stale
@@ -119,7 +121,7 @@ def run_pool(target: Callable[[Worker], None], seeds: Sequence[int], *, name: st
 
     previous = {signum: signal.signal(signum, forward) for signum in (signal.SIGTERM, signal.SIGINT)}
     try:
-        _wait(processes)
+        _wait(processes, while_waiting)
     finally:
         for signum, handler in previous.items():
             signal.signal(signum, handler)
@@ -130,12 +132,14 @@ def run_pool(target: Callable[[Worker], None], seeds: Sequence[int], *, name: st
         raise WorkerError(f"{', '.join(errors)} stopped on an error (traceback above)")
 
 
-def _wait(processes: list[multiprocessing.Process]) -> None:
+def _wait(processes: list[multiprocessing.Process], while_waiting: Callable[[], None] | None) -> None:
     """Wait for every process; after the first error exit, stop the rest (and kill after STOP_WAIT_S)."""
     stopping_since: float | None = None
     running = set(processes)
     while running:
         multiprocessing.connection.wait([p.sentinel for p in running], timeout=1.0)
+        if while_waiting is not None:
+            while_waiting()
         for process in [p for p in running if not p.is_alive()]:
             running.discard(process)
             if process.exitcode < 0:

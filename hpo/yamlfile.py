@@ -49,3 +49,7 @@ def read_yaml(path: str | Path) -> Any:
         where = f" at line {mark.line + 1}" if mark is not None else ""
         problem = getattr(exc, "problem", None) or type(exc).__name__
         raise InputError(f"{path}: not valid YAML{where} ({str(problem)[:200]})") from None
+    except ValueError as exc:
+        # a value the YAML constructors cannot convert, e.g. an integer of more than 4300 digits
+        # (Python's int-from-string limit)
+        raise InputError(f"{path}: a value cannot be read ({str(exc)[:200]})") from None

@@ -5,13 +5,15 @@
 - `problems`: the kinds of study problem (`agent_problem`, `pi_problem`), which parse their part
   of the definition, sign it, run trials, give the paper's parameters and write the best run file;
 - `engine`: launch and resume (worker processes, leases, the budget);
-- `results`: status, the trials table (export) and the best trial's run file.
+- `results`: status, the list of studies, the best trials, the trials table (export) and the
+  best trial's run file.
 """
 from hpo.studies.definition import (StudyDefinition, describe_changes, fingerprint, fingerprint_parts,
                                     load_definition, parse_definition)
 from hpo.studies.engine import launch, open_study, resume
 from hpo.studies.problems import diverged
-from hpo.studies.results import StudyStatus, best, export, status, trials_frame
+from hpo.studies.results import (StudyStatus, StudySummary, best, export, list_studies, status, top_trials,
+                                 trials_frame, trials_text)
 
 
 def paper_params(definition: StudyDefinition) -> dict:
@@ -19,6 +21,6 @@ def paper_params(definition: StudyDefinition) -> dict:
     return definition.problem.paper_params(definition)
 
 
-__all__ = ["StudyDefinition", "StudyStatus", "best", "describe_changes", "diverged", "export", "fingerprint",
-           "fingerprint_parts", "launch", "load_definition", "open_study", "paper_params", "parse_definition",
-           "resume", "status", "trials_frame"]
+__all__ = ["StudyDefinition", "StudyStatus", "StudySummary", "best", "describe_changes", "diverged", "export",
+           "fingerprint", "fingerprint_parts", "launch", "list_studies", "load_definition", "open_study",
+           "paper_params", "parse_definition", "resume", "status", "top_trials", "trials_frame", "trials_text"]

@@ -92,13 +92,17 @@ class AgentProblem(Problem):
                 params[name] = config[name]
         return params
 
-    def config_of(self, trial: optuna.trial.FrozenTrial) -> dict[str, Any]:
+    def trial_config(self, trial: optuna.trial.FrozenTrial) -> dict[str, Any]:
+        """The schema config (every field) of `trial`: lr_decay_duration and final_lr_ratio in its
+        params become lr_decay_end and final_learning_rate (hpo.schema.DERIVED)."""
         return schema.config_from_params(trial.params, self.method, self.fixed, self.algo)
 
     def best_run_file(self, definition, trial: optuna.trial.FrozenTrial) -> dict[str, Any]:
-        """A run file (hpo.schema) that `sec-hpo train --config` and sweeps read."""
+        """A run file (hpo.schema) that `sec-hpo train --config` and sweeps read; its `seed` is the
+        trial's first training seed, so that training it again reproduces the trial."""
+        seeds = trial.user_attrs.get("seeds") or [trial.user_attrs["seed"]]
         return {"benchmark": definition.benchmark, "method": self.method, "algo": self.algo,
-                "steps": self.budget_steps, "config": self.config_of(trial)}
+                "steps": self.budget_steps, "seed": int(seeds[0]), "config": self.trial_config(trial)}
 
 
 def _invert(param: schema.DerivedParam, target: float, base: float) -> float:

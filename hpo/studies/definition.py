@@ -1,29 +1,7 @@
 """A study definition (YAML under studies/search/), its fingerprint and provenance.
 
-A study definition file (every key but benchmark, method and, for agents, budget_steps optional):
-
-    benchmark: grid          # a benchmark of envs.registry (grid | drive)
-    method: sec-ddpg         # sec-ddpg | ddpg (agents, hpo.schema) | pi (the benchmark's baseline PI)
-    algo: ddpg               # agents: ddpg | td3 | sac
-    budget_steps: 500000     # agents: training steps per trial (the schema's budget N)
-    evaluations: 5           # agents: evaluations per seed, the last at the end of training;
-                             #   the earlier ones are the intermediate values pruners see
-    trials: 100              # the budget: finished (COMPLETE or PRUNED) trials to reach
-    workers: 2               # worker processes
-    seed: 0                  # sampler and trial seeds derive from it
-    search: all              # agents: all (the paper's table, hpo.schema) or a list of fields;
-                             # pi: {gain: {low: .., high: .., log: false}} per searched gain
-    fixed: {}                # fields held at a value (schema fields / the baseline's gain fields)
-    sampler: {name: tpe, startup_trials: 10}          # tpe | random | cmaes | gp
-    pruner: {name: none}     # none | median (startup_trials, warmup_evaluations)
-                             #   | successive_halving (min_evaluations, reduction_factor)
-    objective:
-      test_case: hpo         # a test case of the benchmark, SPEC section 5
-      options: {}            # its options, e.g. {episodes: 10, episode_steps: 1000}
-      seeds_per_trial: 1     # agents: seeds trained per trial, aggregated
-      aggregate: mean        # mean | median over the seeds
-      on_diverged: prune     # prune | fail: what a NaN/inf run becomes (reason: user attr "diverged")
-    lease: {heartbeat_s: 10, grace_s: 60, max_retries: 3}     # hpo.lease
+The file format is documented once, in README.md, section "Study definition files" (every key,
+its default and its allowed values); `parse_definition` checks each of them.
 
 What depends on the method (the keys it owns, its search space, how a trial runs) is the
 study's problem (hpo.studies.problems); this module holds what every study shares.
@@ -50,6 +28,10 @@ PRUNER_OPTIONS = {"none": (), "median": ("startup_trials", "warmup_evaluations")
 MAX_SEED = 2**32 - 1         # numpy's seed range; trial seeds wrap around inside it
 MAX_TRIALS = 10_000_000
 MAX_WORKERS = 4096
+# objective options every benchmark's test cases count with; checked here so that a bad count is
+# refused when the file is read, before the study exists
+COUNT_OPTIONS = ("episodes", "episode_steps")
+MAX_OPTION_COUNT = 10**9
 
 
 @dataclass(frozen=True)
@@ -187,6 +169,9 @@ def _parse_objective(data: Any, benchmark: str) -> ObjectiveSpec:
         seeds_per_trial=count("objective.seeds_per_trial", data.get("seeds_per_trial", 1), 1, 1000),
         aggregate=schema.check_choice("objective.aggregate", data.get("aggregate", "mean"), ("mean", "median")),
         on_diverged=schema.check_choice("objective.on_diverged", data.get("on_diverged", "prune"), ("prune", "fail")))
+    for key in COUNT_OPTIONS:
+        if key in spec.options:
+            count(f"objective.options.{key}", spec.options[key], 1, MAX_OPTION_COUNT)
     problems.make_test_case(benchmark, spec.test_case, spec.options)   # its name and options are checked here
     return spec
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 import functools
 import itertools
 import logging
+import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +27,55 @@ from hpo.studies.definition import (StudyDefinition, describe_changes, fingerpri
 log = logging.getLogger(__name__)
 
 OVERRIDES_ATTR = "overrides"       # study user attr: {"trials": n, "workers": n} set on the command line
+WORKER_MEMORY_MB = 190             # resident size of one worker process (torch, SB3, the envs; issue 14)
+PROGRESS_POLL_S = 5.0              # how often the launching process counts finished trials
+PROGRESS_LINES = 10                # about this many progress lines per launch
+
+
+class Progress:
+    """The launching process's progress lines: one per `every` finished trials, with the time
+    left at the pace of this launch so far. Plain log lines (no carriage returns), so a log file
+    or CI output stays readable."""
+
+    def __init__(self, study: optuna.Study, budget: int) -> None:
+        self.study, self.budget = study, budget
+        self.started, self.polled = time.monotonic(), 0.0
+        self.first = worker_pool.finished_count(study)
+        self.every = max(1, (budget - self.first) // PROGRESS_LINES)
+        self.next = self.first + self.every
+
+    def __call__(self) -> None:
+        now = time.monotonic()
+        if now - self.polled < PROGRESS_POLL_S:
+            return
+        self.polled = now
+        finished = worker_pool.finished_count(self.study)
+        if finished < self.next or finished >= self.budget:
+            return
+        left_s = (now - self.started) / (finished - self.first) * (self.budget - finished)
+        log.info("study %s: %d/%d finished, about %s left", self.study.study_name, finished, self.budget,
+                 _duration(left_s))
+        self.next = finished + self.every
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def _start_line(study: optuna.Study, definition: StudyDefinition) -> None:
+    finished = worker_pool.finished_count(study)
+    log.info("study %s: %d trials to run (%d/%d finished) on %d worker process%s", study.study_name,
+             max(0, definition.trials - finished), finished, definition.trials, definition.workers,
+             "" if definition.workers == 1 else "es")
+    cores = os.cpu_count() or 1
+    if definition.workers > cores:
+        log.warning("study %s: %d workers on %d CPU cores; each worker is a process of about %d MB "
+                    "(%.1f GB in all) and they share the cores", study.study_name, definition.workers, cores,
+                    WORKER_MEMORY_MB, definition.workers * WORKER_MEMORY_MB / 1000)
 
 
 def open_study(url: str, name: str, *, sampler_seed: int | None = None,
@@ -69,6 +120,8 @@ def run(url: str, name: str) -> None:
     study.set_user_attr("launches", launch_number)
     study.set_user_attr(worker_pool.HALTED_ATTR, None)
     lease.reap_stale(study, definition.lease)
+    _start_line(study, definition)
+    report = Progress(study, definition.trials)
     progress = -1
     for pool_number in itertools.count():
         finished = worker_pool.finished_count(study)
@@ -79,7 +132,7 @@ def run(url: str, name: str) -> None:
         seeds = [int(s) for s in np.random.SeedSequence([definition.seed, launch_number, pool_number])
                  .generate_state(definition.workers) % 2 ** 31]
         try:
-            worker_pool.run_pool(functools.partial(_study_worker, url, name), seeds)
+            worker_pool.run_pool(functools.partial(_study_worker, url, name), seeds, while_waiting=report)
         finally:
             # every local worker has exited: their unfinished trials are stale now, not RUNNING
             lease.reap_stale(study, definition.lease)

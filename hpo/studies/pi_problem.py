@@ -109,6 +109,10 @@ class PIProblem(Problem):
                                  f"range [{r.low:g}, {r.high:g}]")
         return params
 
+    def trial_config(self, trial: optuna.trial.FrozenTrial) -> dict[str, Any]:
+        """Every gain of the baseline: the searched ones from the trial, fixed ones, the authors' for the rest."""
+        return dataclasses.asdict(_gains_type(self.benchmark)(**self.fixed, **trial.params))
+
     def best_run_file(self, definition, trial: optuna.trial.FrozenTrial) -> dict[str, Any]:
         return {"benchmark": definition.benchmark, "method": "pi", "config": {**self.fixed, **trial.params}}
 

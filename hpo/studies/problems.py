@@ -1,6 +1,7 @@
 """The kinds of study problem. A study's definition holds one problem object, which knows the
 definition keys it owns (`KEYS`), how to parse and sign them, how a trial runs (`objective`), the
-paper's parameters (`paper_params`) and what the best trial's run file says (`best_run_file`).
+paper's parameters (`paper_params`), the settings a trial ran with (`trial_config`) and what the
+best trial's run file says (`best_run_file`).
 The engine (hpo.studies.engine) calls these and never asks which kind it has.
 
 Kinds: `AgentProblem` (method sec-ddpg / ddpg: train agents with the trial's hyperparameters, in
@@ -53,6 +54,11 @@ class Problem:
         raise NotImplementedError
 
     def paper_params(self, definition) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def trial_config(self, trial: optuna.trial.FrozenTrial) -> dict[str, Any]:
+        """Every setting a trial ran with, by the names of the run file's `config` (searched
+        ones resolved from the trial's params, fixed ones, defaults)."""
         raise NotImplementedError
 
     def best_run_file(self, definition, trial: optuna.trial.FrozenTrial) -> dict[str, Any]:

@@ -90,11 +90,15 @@ def best_trial(study: optuna.Study) -> FrozenTrial | None:
 
 
 def trials_frame(name: str, *, storage_url: str | None = None):
-    """One row per trial: state, value, seed, holder, durations, retry origin, reasons, params
-    (params_*), every other user attr (attr_*) and the intermediate values (step_<training step>)."""
+    """One row per trial: state, value, seed, holder, durations, retry origin, reasons, the
+    sampled params (params_*, as the sampler names them), every setting the trial ran with
+    (config_<field>: searched, fixed and default ones, by the run file's names; lr_decay_duration
+    and final_lr_ratio are sampled and become lr_decay_end and final_learning_rate), every other
+    user attr (attr_*) and the intermediate values (step_<training step>)."""
     import pandas as pd
 
-    study, _ = open_study(storage.resolve_url(storage_url), name, read_only=True)
+    study, definition = open_study(storage.resolve_url(storage_url), name, read_only=True)
+    problem = definition.problem
     rows = []
     for t in study.get_trials(deepcopy=False):
         duration = (t.datetime_complete - t.datetime_start).total_seconds() \
@@ -103,6 +107,8 @@ def trials_frame(name: str, *, storage_url: str | None = None):
                                "retry_of": lease.retried_from(t), "datetime_start": t.datetime_start,
                                "datetime_complete": t.datetime_complete, "duration_s": duration}
         row.update({f"params_{k}": v for k, v in t.params.items()})
+        if len(t.params) == len(problem.searched):    # a trial given back or killed early drew none or some
+            row.update({f"config_{k}": v for k, v in problem.trial_config(t).items()})
         row.update({f"attr_{k}": json.dumps(v) if isinstance(v, (list, dict)) else v for k, v in t.user_attrs.items()})
         row.update({f"step_{step}": value for step, value in sorted(t.intermediate_values.items())})
         rows.append(row)
@@ -110,6 +116,57 @@ def trials_frame(name: str, *, storage_url: str | None = None):
     if len(frame):
         frame["retry_of"] = frame["retry_of"].astype("Int64")
     return frame
+
+
+def top_trials(name: str, k: int, *, storage_url: str | None = None) -> list[FrozenTrial]:
+    """The `k` COMPLETE trials of highest value, best first (ties: the earlier trial first)."""
+    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+        raise InputError(f"--top = {k!r} must be an integer >= 1")
+    study, _ = open_study(storage.resolve_url(storage_url), name, read_only=True)
+    complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+    return sorted(complete, key=lambda t: (-t.value, t.number))[:k]
+
+
+def trials_text(trials: list[FrozenTrial]) -> str:
+    """One line per trial: number, value, seed, state and params."""
+    lines = [f"{'trial':>6} {'value':>12} {'seed':>10}  {'state':<8} params"]
+    for t in trials:
+        params = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in t.params.items())
+        value = f"{t.value:.6g}" if t.value is not None else "-"
+        lines.append(f"{t.number:>6} {value:>12} {t.user_attrs.get('seed', '-')!s:>10}  {t.state.name:<8} {params}")
+    return "\n".join(lines)
+
+
+@dataclass
+class StudySummary:
+    name: str
+    method: str | None            # None: a study not made by `sec-hpo study launch`
+    benchmark: str | None
+    budget: int | None
+    counts: dict[str, int]
+    best_value: float | None
+
+    def line(self) -> str:
+        counts = ", ".join(f"{state} {n}" for state, n in self.counts.items() if n) or "no trials"
+        best = f"best {self.best_value:.6g}" if self.best_value is not None else "no complete trial"
+        kind = f"{self.benchmark} {self.method}" if self.method else "(not a sec-hpo study)"
+        budget = f"budget {self.budget}" if self.budget is not None else ""
+        return "  ".join(part for part in (self.name, kind, budget, counts, best) if part)
+
+
+def list_studies(*, storage_url: str | None = None) -> list[StudySummary]:
+    """Every study of the storage: name, benchmark and method, budget, trials per state, best value."""
+    opened = storage.open_storage(storage.resolve_url(storage_url), read_only=True)
+    summaries = []
+    for name in storage.study_names(opened):
+        study = storage.load_study(opened, name)
+        trials = study.get_trials(deepcopy=False)
+        definition = study.user_attrs.get("definition") or {}
+        best = best_trial(study)
+        summaries.append(StudySummary(name, definition.get("method"), definition.get("benchmark"),
+                                      definition.get("trials"), state_counts(trials),
+                                      best.value if best else None))
+    return summaries
 
 
 def check_output_file(option: str, out: Path) -> Path:
@@ -144,7 +201,7 @@ def best(name: str, *, out: str | Path, storage_url: str | None = None) -> Path:
     if trial is None:
         raise InputError(f"study {name!r} has no complete trial yet")
     data = definition.problem.best_run_file(definition, trial)
-    header = f"# best trial {trial.number} of study {name}: value {trial.value:.6g}, seed {trial.user_attrs.get('seed')}\n"
+    header = f"# best trial {trial.number} of study {name}: value {trial.value:.6g}, trial seed {trial.user_attrs.get('seed')}\n"
     from hpo.atomic import write_atomic
     with write_atomic(out, "--out") as tmp:
         tmp.write_text(header + yaml.safe_dump(data, sort_keys=False))
