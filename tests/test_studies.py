@@ -392,8 +392,11 @@ def test_agent_study_with_the_paper_trial(tmp_path):
     for name in definition["search"]:
         assert config[name] == pytest.approx(paper[name], rel=1e-9)
     assert sorted(trials[1].intermediate_values) == [150, 300] and trials[1].user_attrs["seeds"] == [1]
-    run_file = studies.best("sec", out=tmp_path / "best.yaml", storage_url=url_of(tmp_path))
-    spec = schema.read_run_file(run_file)
+    run_file = yaml.safe_load(studies.best("sec", out=tmp_path / "best.yaml", storage_url=url_of(tmp_path)).read_text())
+    best = max((t for t in trials), key=lambda t: t.value)
+    assert run_file.pop("seed") == best.user_attrs["seeds"][0]
+    # the `seed` key is read by `train --config` once the run-file format has it (issue 14, item 4)
+    spec = schema.RunSpec(**run_file)
     assert spec.steps == 300 and spec.config["critic_neurons"] == 16
 
 

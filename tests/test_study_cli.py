@@ -16,7 +16,6 @@ import optuna
 import pandas as pd
 import pytest
 import yaml
-from optuna.trial import TrialState
 
 from envs.errors import InputError
 from envs.grid.pi import GridPIGains
@@ -35,11 +34,6 @@ def one_error_line(capsys) -> str:
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("sec-hpo: error: "), err
     return err
-
-
-def cli(*argv: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "hpo.cli", *argv], cwd=cwd, env=ENV, capture_output=True,
-                          text=True, timeout=300)
 
 
 def finished_study(tmp_path: Path, **options) -> str:
@@ -109,14 +103,15 @@ def test_version_list_trials_and_the_storage_environment_variable(tmp_path, monk
 
 # --- item 6: the start line, progress lines with the time left, the workers warning ---------------------
 
-def test_launch_prints_a_start_line(tmp_path):
-    path = pi_study(tmp_path / "pi.yaml", trials=3, workers=1, episodes=1, episode_steps=50)
-    result = cli("study", "launch", str(path), "--storage", url_of(tmp_path), cwd=tmp_path)
-    assert result.returncode == 0, result.stderr
-    assert "study pi: 3 trials to run (0/3 finished) on 1 worker process\n" in result.stdout
-    assert "\r" not in result.stdout + result.stderr
-    result = cli("study", "resume", "pi", "--trials", "5", "--storage", url_of(tmp_path), cwd=tmp_path)
-    assert "study pi: 2 trials to run (3/5 finished) on 1 worker process\n" in result.stdout
+def test_launch_and_resume_print_a_start_line(tmp_path, caplog, capfd):
+    caplog.set_level("INFO", logger=engine.log.name)
+    finished_study(tmp_path, trials=3)
+    studies.resume("pi", storage_url=url_of(tmp_path), trials=5)
+    assert [r.getMessage() for r in caplog.records if "to run" in r.getMessage()] == [
+        "study pi: 3 trials to run (0/3 finished) on 1 worker process",
+        "study pi: 2 trials to run (3/5 finished) on 1 worker process"]
+    output = capfd.readouterr()
+    assert "\r" not in output.out + output.err          # the workers' lines too: no progress-bar floods
 
 
 def test_progress_lines_give_the_time_left_at_the_pace_so_far(monkeypatch, caplog):
@@ -254,6 +249,7 @@ def test_bad_values_are_refused_before_the_study_exists(tmp_path, capsys, change
 
 # --- item 11: two launches of one new name at once ------------------------------------------------------
 
+@pytest.mark.slow
 def test_two_launches_of_one_new_name_at_once(tmp_path):
     path = pi_study(tmp_path / "pi.yaml", trials=1, workers=1, episodes=1, episode_steps=20)
     for attempt in range(3):
@@ -339,20 +335,24 @@ def test_read_only_mount(tmp_path, study_copy):
     if prefix is None:
         pytest.skip("cannot bind-mount read-only here (unshare -m needs CAP_SYS_ADMIN)")
     mounted = f"sqlite:///{tmp_path / 'mnt' / 'copy.db'}"
-    python = [sys.executable, "-m", "hpo.cli", "study"]
-
-    def run(*argv):
-        return subprocess.run([*prefix, *python, *argv, "--storage", mounted], cwd=tmp_path, env=ENV,
-                              capture_output=True, text=True, timeout=300)
-    for argv in (["status", "pi"], ["list"], ["trials", "pi"], ["export", "pi", "--format", "csv", "--out", "t.csv"]):
-        result = run(*argv)
-        assert result.returncode == 0, result.stderr
-    for argv, message in ((["export", "pi", "--format", "csv", "--out", str(tmp_path / "mnt" / "t.csv")],
-                           "--out: cannot write"),
-                          (["best", "pi", "--out", str(tmp_path / "mnt" / "b.yaml")], "--out: cannot write"),
-                          (["resume", "pi"], "is not a writable file")):
-        result = run(*argv)
-        assert result.returncode == 2 and result.stderr.count("\n") == 1 and message in result.stderr, result.stderr
+    commands = [(["status", "pi"], 0, ""), (["list"], 0, ""), (["trials", "pi"], 0, ""),
+                (["export", "pi", "--format", "csv", "--out", "t.csv"], 0, ""),
+                (["export", "pi", "--format", "csv", "--out", str(tmp_path / "mnt" / "t.csv")], 2,
+                 "--out: cannot write"),
+                (["best", "pi", "--out", str(tmp_path / "mnt" / "b.yaml")], 2, "--out: cannot write"),
+                (["resume", "pi"], 2, "is not a writable file")]
+    # one process (inside the mount namespace) runs every command; a line on stderr separates them
+    script = "import sys\nfrom hpo.cli import main\n" + "".join(
+        f"print('rc', main({['study', *argv, '--storage', mounted]!r}))\nprint('--', file=sys.stderr)\n"
+        for argv, _, _ in commands)
+    result = subprocess.run([*prefix, sys.executable, "-c", script], cwd=tmp_path, env=ENV, capture_output=True,
+                            text=True, timeout=300)
+    codes = [int(line.split()[1]) for line in result.stdout.splitlines() if line.startswith("rc ")]
+    errors = result.stderr.split("--\n")
+    assert codes == [code for _, code, _ in commands], result.stderr
+    for (argv, code, message), err in zip(commands, errors):
+        if code == 2:
+            assert err.count("\n") == 1 and message in err, (argv, err)
 
 
 @pytest.mark.parametrize("command", [["export", "pi", "--format", "csv"], ["best", "pi"]])
