@@ -3,7 +3,17 @@
 
 The storage URL is the only thing that changes between a laptop and a cluster. The default is
 the environment variable SEC_HPO_STORAGE if set, else an SQLite file in the working directory;
-`postgresql://user@host/db` works unchanged.
+`postgresql://user@host/db` works unchanged (driver: psycopg 3). `journal:///study.log`
+(relative) or `journal:////abs/study.log` is optuna's journal file, for one machine only:
+- it keeps no heartbeats (optuna's heartbeat and fail_stale_trials need an RDB storage), so
+  hpo.lease reaps a trial only when its holder was a process on this machine that is gone (or
+  it recorded no holder and started more than the grace period ago); a trial held on another
+  machine stays RUNNING for ever;
+- every process replays the whole log when it opens the study (slower as the log grows);
+- writers serialise on a lock file beside it; the lock of a writer killed while it wrote is
+  broken after 30 s (optuna's JournalFileSymlinkLock grace period);
+- a crash of the machine in the middle of a write can leave a torn last line, which optuna
+  refuses to read past.
 
 SQLite is put in WAL mode (readers never block the writer; the mode is stored in the file) and
 every connection waits up to `BUSY_TIMEOUT_S` for a lock and syncs at WAL checkpoints only
@@ -22,15 +32,16 @@ import sqlite3
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Callable, TypeVar
+from typing import Any, Callable, Sequence, TypeVar
 
 import optuna
+import optuna.storages.journal
 import sqlalchemy.event
 import sqlalchemy.exc
 from optuna.storages import BaseStorage, RDBStorage
 from optuna.storages._heartbeat import BaseHeartbeat
 from optuna.trial import FrozenTrial, TrialState
-from sqlalchemy.engine import make_url
+from sqlalchemy.engine import URL, make_url
 
 from envs.errors import InputError
 
@@ -39,7 +50,11 @@ URL_ENV = "SEC_HPO_STORAGE"       # the default storage URL of every command tha
 BUSY_TIMEOUT_S = 30.0
 RETRY_ATTEMPTS = 10
 RETRY_BASE_S = 0.02          # first backoff; doubles per attempt (jittered), about 20 s in all
-SUPPORTED_DIALECTS = ("sqlite", "postgresql", "mysql")
+SUPPORTED_DIALECTS = ("sqlite", "postgresql", "mysql", "journal")
+FILE_SCHEMES = ("sqlite", "journal")       # storages in one local file
+# the pip package of each SQLAlchemy driver, named when the driver is missing
+DRIVER_PACKAGES = {"psycopg2": "psycopg2-binary", "psycopg": "psycopg[binary]", "pg8000": "pg8000",
+                   "mysqldb": "mysqlclient", "pymysql": "PyMySQL"}
 
 T = TypeVar("T")
 
@@ -52,8 +67,8 @@ def resolve_url(url: str | None) -> str:
     """The absolute form of a storage URL (None = $SEC_HPO_STORAGE, else the default file in the
     working directory).
 
-    A relative SQLite path is anchored at the working directory, so worker processes and a later
-    `resume` from elsewhere open the same file.
+    A relative SQLite or journal path is anchored at the working directory, so worker processes
+    and a later `resume` from elsewhere open the same file.
     """
     if url is None:
         url = os.environ.get(URL_ENV) or None
@@ -67,24 +82,39 @@ def resolve_url(url: str | None) -> str:
     if parsed.get_backend_name() not in SUPPORTED_DIALECTS:
         raise InputError(f"--storage: unsupported database {parsed.get_backend_name()!r}; "
                          f"choose one of {', '.join(SUPPORTED_DIALECTS)}")
-    if parsed.get_backend_name() != "sqlite":
+    if parsed.get_backend_name() not in FILE_SCHEMES:
+        _check_driver(parsed)
         return url
     if not parsed.database or parsed.database == ":memory:":
-        raise InputError("--storage: an in-memory SQLite database cannot be shared by worker processes; "
-                         "give a file, e.g. sqlite:///study.db")
+        raise InputError(f"--storage: an in-memory {parsed.get_backend_name()} storage cannot be shared by worker "
+                         f"processes; give a file, e.g. {parsed.get_backend_name()}:///study.db")
     return parsed.set(database=str(Path(parsed.database).expanduser().absolute())).render_as_string(
         hide_password=False)
 
 
-def sqlite_path(url: str) -> Path | None:
-    """The database file of an SQLite URL; None for server databases."""
+def _check_driver(parsed: URL) -> None:
+    """InputError naming the pip package when the URL's database driver cannot be imported."""
+    try:
+        parsed.get_dialect().import_dbapi()
+    except sqlalchemy.exc.NoSuchModuleError:
+        raise InputError(f"--storage: unknown driver {parsed.drivername!r}; e.g. postgresql:// or "
+                         "postgresql+psycopg://") from None
+    except ImportError:
+        driver = parsed.get_driver_name()
+        raise InputError(f"--storage: {parsed.get_backend_name()} needs the Python driver {driver}, which is not "
+                         f"installed (pip install {DRIVER_PACKAGES.get(driver, driver)})") from None
+
+
+def database_file(url: str) -> Path | None:
+    """The file of an SQLite or journal URL; None for server databases."""
     parsed = make_url(url)
-    return Path(parsed.database) if parsed.get_backend_name() == "sqlite" else None
+    return Path(parsed.database) if parsed.get_backend_name() in FILE_SCHEMES else None
 
 
 def check_writable(url: str) -> None:
-    """Raise InputError unless the SQLite file of `url` can be created or written; creates nothing."""
-    path = sqlite_path(url)
+    """Raise InputError unless the SQLite or journal file of `url` can be created or written;
+    creates nothing."""
+    path = database_file(url)
     if path is None:
         return
     if path.exists():
@@ -189,23 +219,36 @@ def _connect_read_only(path: Path) -> sqlite3.Connection:
     return sqlite3.connect(f"file:{path}?{mode}", uri=True, timeout=BUSY_TIMEOUT_S, check_same_thread=False)
 
 
+class JournalFileStorage(optuna.storages.JournalStorage):
+    """optuna's journal storage on one local file, with its URL (for messages, like RDBStorage.url)."""
+
+    def __init__(self, path: Path) -> None:
+        super().__init__(optuna.storages.journal.JournalFileBackend(str(path)))
+        self.url = f"journal:///{path}"
+
+
 def open_storage(url: str | None = None, *, create: bool = False, heartbeat_s: int | None = None,
-                 grace_s: int | None = None, read_only: bool = False) -> RetryingRDBStorage:
+                 grace_s: int | None = None, read_only: bool = False) -> RetryingRDBStorage | JournalFileStorage:
     """Open the storage at `url` (None = the default SQLite file in the working directory).
 
-    `create=False` refuses a missing SQLite file instead of making an empty one. `heartbeat_s`
-    and `grace_s` set optuna's trial heartbeat (hpo.lease.LeasePolicy.storage_options).
-    `read_only=True` (status, export, list, trials) opens an SQLite file without writing to it,
-    so it works on a read-only file or mount.
+    `create=False` refuses a missing SQLite or journal file instead of making an empty one.
+    `heartbeat_s` and `grace_s` set optuna's trial heartbeat (hpo.lease.LeasePolicy.storage_options;
+    a journal has none). `read_only=True` (status, list, trials, export, best) opens an SQLite
+    file without writing to it, so it works on a read-only file or mount (a journal file must be
+    writable: optuna opens it for appending).
     """
     url = resolve_url(url)
-    path = sqlite_path(url)
-    engine_kwargs: dict[str, Any] = {}
+    path = database_file(url)
     if path is not None:
         if not create and not path.exists():
             raise InputError(f"--storage: no study database at {path}")
         if path.exists() and not path.is_file():
             raise InputError(f"--storage: {path} is not a file")
+    if make_url(url).get_backend_name() == "journal":
+        check_writable(url)
+        return JournalFileStorage(path)
+    engine_kwargs: dict[str, Any] = {}
+    if path is not None:
         if read_only:
             engine_kwargs["creator"] = functools.partial(_connect_read_only, path)
         else:
@@ -258,17 +301,70 @@ def load_study(storage: BaseStorage, name: str, *, sampler: optuna.samplers.Base
     return optuna.load_study(study_name=name, storage=storage, sampler=sampler, pruner=pruner)
 
 
+def copy_studies(source_url: str, destination_url: str, names: Sequence[str] = ()) -> dict[str, int]:
+    """Copy studies (`names`, default all) from one storage to another; returns {name: trials copied}.
+
+    optuna.copy_study keeps the direction, the study's user and system attrs and every trial in
+    order (so with its number): state, values, params and distributions, intermediate values, user
+    and system attrs, start and end times. Heartbeats are not copied (a RUNNING trial arrives
+    without one; its lease then decides from its holder). Every name is checked, against both
+    storages, before anything is copied: a study missing from the source, or one the destination
+    already has, is refused.
+    """
+    source = open_storage(source_url)
+    available = study_names(source)
+    names = list(dict.fromkeys(names)) or available
+    if not names:
+        raise InputError(f"no studies in {_where(source)}")
+    missing = [name for name in names if name not in available]
+    if missing:
+        raise InputError(f"--study: no study named {missing[0]!r} in {_where(source)} "
+                         f"(studies there: {', '.join(available) or 'none'})")
+    destination = open_storage(destination_url, create=True)
+    taken = [name for name in names if name in study_names(destination)]
+    if taken:
+        raise InputError(f"study {taken[0]!r} already exists in {_where(destination)}; nothing was copied "
+                         "(copy the others with --study, or delete it there first)")
+    copied = {}
+    for name in names:
+        optuna.copy_study(from_study_name=name, from_storage=source, to_storage=destination)
+        copied[name] = len(source.get_all_trials(source.get_study_id_from_name(name), deepcopy=False))
+    return copied
+
+
+def display_url(url: str) -> str:
+    """`url` without its password, for messages."""
+    return make_url(url).render_as_string()
+
+
 def _where(storage: BaseStorage) -> str:
     url = getattr(storage, "url", None)
     return make_url(url).render_as_string() if url else "the storage"
 
 
+def database_exists(url: str) -> bool:
+    """False only for an SQLite or journal file that does not exist yet (a server database always exists)."""
+    path = database_file(resolve_url(url))
+    return path is None or path.exists()
+
+
 def study_exists(url: str, name: str) -> bool:
-    """Whether `url` (an existing database) holds a study `name`; False for a missing SQLite file."""
-    path = sqlite_path(resolve_url(url))
+    """Whether `url` holds a study `name`; False for a missing SQLite file or one without tables yet
+    (another process is creating it). Reads only."""
+    url = resolve_url(url)
+    path = database_file(url)
     if path is not None and not path.exists():
         return False
-    return name in study_names(open_storage(url))
+    if path is None or make_url(url).get_backend_name() != "sqlite":
+        return name in study_names(open_storage(url))
+    try:
+        with contextlib.closing(_connect_read_only(path)) as connection:
+            tables = {row[0] for row in connection.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            if "studies" not in tables:
+                return False
+            return connection.execute("SELECT 1 FROM studies WHERE study_name = ?", (name,)).fetchone() is not None
+    except sqlite3.DatabaseError as exc:
+        raise InputError(f"--storage: {path} is not a usable SQLite database ({exc})") from None
 
 
 NAME_MAX = 200
@@ -289,13 +385,15 @@ def check_study_name(name: str) -> str:
 # --- trials: what hpo.lease and hpo.workers need below optuna's public Study API -------------------
 
 def record_heartbeat(study: optuna.Study, trial: optuna.Trial) -> None:
-    study._storage.record_heartbeat(trial._trial_id)
+    # a journal keeps no heartbeats (module docstring)
+    if isinstance(study._storage, BaseHeartbeat):
+        study._storage.record_heartbeat(trial._trial_id)
 
 
 def expired_trials(study: optuna.Study) -> set[int]:
     """Numbers of the RUNNING trials whose heartbeat is older than the storage's grace period."""
     opened = study._storage
-    if not opened.get_heartbeat_interval():
+    if not isinstance(opened, BaseHeartbeat) or not opened.get_heartbeat_interval():
         return set()
     # optuna answers this query only at the storage level (its own stale-trial reaper uses it)
     return {opened.get_trial_number_from_id(trial_id) for trial_id in opened._get_stale_trial_ids(study._study_id)}

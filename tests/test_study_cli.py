@@ -58,7 +58,7 @@ def study_copy(shared_study, tmp_path) -> str:
 
 def checkpointed_copy(url: str, directory: Path) -> Path:
     """The study database as one file (WAL folded in), copied to `directory`."""
-    source = storage.sqlite_path(url)
+    source = storage.database_file(url)
     with sqlite3.connect(source) as connection:
         connection.execute("PRAGMA wal_checkpoint(TRUNCATE)")
     directory.mkdir(exist_ok=True)
