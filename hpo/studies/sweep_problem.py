@@ -107,6 +107,10 @@ class SweepProblem(Problem):
     def paper_params(self, definition) -> dict[str, Any]:
         raise InputError("a sweep has no search space to enqueue the paper's configuration into")
 
+    def trial_config(self, trial: optuna.trial.FrozenTrial) -> dict[str, Any]:
+        cell = trial.user_attrs.get("cell")
+        return self.config(cell["config"], cell["method"]) if cell else {}
+
     def best_run_file(self, definition, trial: optuna.trial.FrozenTrial) -> dict[str, Any]:
         cell = trial.user_attrs["cell"]
         return {"benchmark": definition.benchmark, "method": cell["method"], "algo": self.algo, "steps": self.steps,
