@@ -105,7 +105,7 @@ def _from_study(text: str, methods: list[str], storage_url: str | None) -> Confi
     if not complete:
         raise InputError(f"--config study:{name}: the study has no complete trial yet")
     chosen = complete[:k or 1]
-    configs = tuple(SweepConfig(f"trial{t.number}", {m: _for_method(problem.config_of(t), m, problem.algo)
+    configs = tuple(SweepConfig(f"trial{t.number}", {m: _for_method(problem.trial_config(t), m, problem.algo)
                                                      for m in methods or [problem.method]},
                                 t.value, t.number) for t in chosen)
     tuning = sorted({int(s) for t in study.get_trials(deepcopy=False)
