@@ -17,7 +17,7 @@ from optuna.trial import TrialState
 from envs.errors import InputError
 from hpo import lease, storage, studies
 from hpo.cli import main
-from test_studies import pi_study
+from test_studies import PI_SEARCH, pi_study
 
 REPO = Path(__file__).resolve().parents[1]
 TRIAL_FIELDS = ("number", "state", "values", "params", "distributions", "intermediate_values", "user_attrs",
@@ -68,7 +68,7 @@ def test_kill_9_a_worker_then_resume(tmp_path, study_url):
     while victim is None and time.monotonic() < deadline:
         time.sleep(0.1)
         # a trial whose objective has drawn its parameters (one killed before that has none to keep)
-        running = [t for t in running_trials(study_url, "pi") if "pid" in t.user_attrs and t.params]
+        running = [t for t in running_trials(study_url, "pi") if "pid" in t.user_attrs and len(t.params) == len(PI_SEARCH)]
         if not running:
             continue
         # freeze the worker, then make sure its trial is still the one running: a trial that

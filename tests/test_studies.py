@@ -76,7 +76,8 @@ def test_two_workers_share_one_sqlite_file(tmp_path, capfd):
     assert len(trials) == 8
     assert len({tuple(sorted(t.params.items())) for t in trials}) == len(trials)
     assert {t.user_attrs["worker"] for t in trials} <= {0, 1}     # a late-starting worker may find none left
-    assert trials[0].params == {"voltage_kp": 0.0, "voltage_ki": 182.0, "current_kp": 0.0308, "current_ki": 13.3584}
+    (paper,) = [t for t in trials if t.user_attrs.get("source") == "paper"]
+    assert paper.params == {"voltage_kp": 0.0, "voltage_ki": 182.0, "current_kp": 0.0308, "current_ki": 13.3584}
     assert [t.user_attrs["seed"] for t in trials] == [t.number for t in trials]
     assert result.finished == len(trials) and result.best_value == max(t.value for t in trials)
     with sqlite3.connect(tmp_path / "studies.db") as connection:
@@ -106,7 +107,7 @@ def test_kill_9_a_worker_then_resume(tmp_path):
     while victim is None and time.monotonic() < deadline:
         time.sleep(0.1)
         # a trial whose objective has drawn its parameters (one killed before that has none to keep)
-        running = [t for t in running_trials(tmp_path, "pi") if "pid" in t.user_attrs and t.params]
+        running = [t for t in running_trials(tmp_path, "pi") if "pid" in t.user_attrs and len(t.params) == len(PI_SEARCH)]
         if not running:
             continue
         # freeze the worker, then make sure its trial is still the one running: a trial that
