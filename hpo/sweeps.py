@@ -15,10 +15,8 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import math
 import statistics
 import sys
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any

@@ -86,7 +86,6 @@ def resumed_run(record, out, flags: dict, config: dict, seed: int | None) -> tup
 
 
 def run(args: argparse.Namespace) -> int:
-    import sys
     from pathlib import Path
 
     from envs.registry import get_test_case

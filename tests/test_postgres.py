@@ -6,7 +6,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import optuna
@@ -17,7 +16,7 @@ from optuna.trial import TrialState
 from envs.errors import InputError
 from hpo import lease, storage, studies
 from hpo.cli import main
-from test_studies import PI_SEARCH, pi_study
+from test_studies import freeze_a_running_trial, pi_study
 
 REPO = Path(__file__).resolve().parents[1]
 TRIAL_FIELDS = ("number", "state", "values", "params", "distributions", "intermediate_values", "user_attrs",
@@ -63,26 +62,7 @@ def test_kill_9_a_worker_then_resume(tmp_path, study_url):
     launcher = subprocess.Popen([sys.executable, "-m", "hpo.cli", "study", "launch", str(path), "--name", "pi",
                                  "--storage", study_url], cwd=tmp_path, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
-    deadline = time.monotonic() + 60
-    victim = None
-    while victim is None and time.monotonic() < deadline:
-        time.sleep(0.1)
-        # a trial whose objective has drawn its parameters (one killed before that has none to keep)
-        running = [t for t in running_trials(study_url, "pi") if "pid" in t.user_attrs and len(t.params) == len(PI_SEARCH)]
-        if not running:
-            continue
-        # freeze the worker, then make sure its trial is still the one running: a trial that
-        # finished between the poll and the signal would not be a killed trial
-        pid = running[0].user_attrs["pid"]
-        os.kill(pid, signal.SIGSTOP)
-        still = [t for t in running_trials(study_url, "pi") if t.number == running[0].number]
-        if still:
-            victim = still[0]
-        else:
-            os.kill(pid, signal.SIGCONT)
-    if victim is None:
-        launcher.kill()
-        pytest.fail(f"no trial started: {launcher.communicate()}")
+    victim = freeze_a_running_trial(lambda: running_trials(study_url, "pi"), launcher)
     before = {t.number: (t.params, t.value) for t in trials_of(study_url, "pi") if t.state == TrialState.COMPLETE}
     os.kill(victim.user_attrs["pid"], signal.SIGKILL)
     launcher.communicate(timeout=120)

@@ -11,6 +11,7 @@ import sys
 import time
 import warnings
 from pathlib import Path
+from typing import Callable
 
 import optuna
 import pandas as pd
@@ -99,29 +100,30 @@ def test_two_workers_share_one_sqlite_file(tmp_path, capfd):
     assert best["method"] == "pi" and set(best["config"]) == set(PI_SEARCH)
 
 
+def freeze_a_running_trial(running: Callable[[], list], launcher: subprocess.Popen):
+    """A RUNNING trial whose objective has drawn all its gains (one killed before that has fewer to
+    keep), with its worker frozen (SIGSTOP) and checked to still hold it: a trial that finished
+    between the poll and the signal would not be a killed trial."""
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        time.sleep(0.1)
+        candidates = [t for t in running() if "pid" in t.user_attrs and len(t.params) == len(PI_SEARCH)]
+        if not candidates:
+            continue
+        pid = candidates[0].user_attrs["pid"]
+        os.kill(pid, signal.SIGSTOP)
+        still = [t for t in running() if t.number == candidates[0].number]
+        if still:
+            return still[0]
+        os.kill(pid, signal.SIGCONT)
+    launcher.kill()
+    pytest.fail(f"no trial started: {launcher.communicate()}")
+
+
 def test_kill_9_a_worker_then_resume(tmp_path):
     path = pi_study(tmp_path / "pi.yaml", trials=6, episodes=10, episode_steps=1000)
     launcher = start_launch(tmp_path, path)
-    deadline = time.monotonic() + 60
-    victim = None
-    while victim is None and time.monotonic() < deadline:
-        time.sleep(0.1)
-        # a trial whose objective has drawn its parameters (one killed before that has none to keep)
-        running = [t for t in running_trials(tmp_path, "pi") if "pid" in t.user_attrs and len(t.params) == len(PI_SEARCH)]
-        if not running:
-            continue
-        # freeze the worker, then make sure its trial is still the one running: a trial that
-        # finished between the poll and the signal would not be a killed trial
-        pid = running[0].user_attrs["pid"]
-        os.kill(pid, signal.SIGSTOP)
-        still = [t for t in running_trials(tmp_path, "pi") if t.number == running[0].number]
-        if still:
-            victim = still[0]
-        else:
-            os.kill(pid, signal.SIGCONT)
-    if victim is None:
-        launcher.kill()
-        pytest.fail(f"no trial started: {launcher.communicate()}")
+    victim = freeze_a_running_trial(lambda: running_trials(tmp_path, "pi"), launcher)
     before = {t.number: (t.params, t.value) for t in load(tmp_path, "pi").get_trials(states=(TrialState.COMPLETE,))}
     os.kill(victim.user_attrs["pid"], signal.SIGKILL)
     launcher.communicate(timeout=120)

@@ -141,7 +141,6 @@ def test_a_failing_cell_is_recorded_and_does_not_stop_the_sweep(tmp_path, monkey
     monkeypatch.setattr(sweep_problem.CellObjective, "_train_and_score", flaky)
     args = sweep_args(tmp_path, "f", seeds="0-1")
     args["workers"] = 1
-    sweep = sweeps.SweepProblem  # noqa: F841  (the class is public API)
     # run the cells in this process so the monkeypatch applies
     sweeps.run(**args, create_only=True)
     study, definition = studies.open_study(url_of(tmp_path), "f")

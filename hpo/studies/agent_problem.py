@@ -13,7 +13,7 @@ import optuna
 
 from envs.errors import InputError
 from hpo import schema
-from hpo.studies.parse import check_keys, count, mapping
+from hpo.studies.parse import count, mapping
 from hpo.studies.problems import Problem, diverged, make_test_case
 
 
