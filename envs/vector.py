@@ -1,0 +1,258 @@
+"""The grid env and the agent wrappers batched over K environments (issue 12).
+
+The single-env classes are the specification; each class here is the batched form of one of
+them, line for line, and tests/test_batched.py checks that K single envs fed the same actions
+give the same numbers:
+
+    VectorGridEnv            envs.grid.GridEnv (step and measurement; reset IS GridEnv.reset)
+    VectorSecWrapper         envs.wrappers.SecWrapper
+    VectorTrackingFeatures   envs.wrappers.TrackingFeatures
+
+Arrays carry a leading env axis K. The API is gymnasium.vector's (`reset(seed=[...]) -> obs,
+infos`, `step(actions) -> obs, rewards, terminations, truncations, infos`, infos a dict of
+arrays) without autoreset: the episodes of one batch have the same length, so they all end at
+the same step and the caller resets them together.
+
+The drive benchmark steps gym-electric-motor's ODE solver one env at a time; it has no batched
+form here (the batched trainer refuses it).
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import gymnasium as gym
+import numpy as np
+
+from envs.errors import InputError
+from envs.frames import clip_unit, park_matrices
+from envs.grid import GridEnv, GridPlant, voltage_tracking_reward
+from envs.wrappers import SecConfig, penalty_scale
+
+
+def check_actions(actions: np.ndarray, space: gym.spaces.Box, num_envs: int, who: str) -> np.ndarray:
+    """The batched envs.wrappers.check_action: shape (K,) + space.shape, finite."""
+    actions = np.asarray(actions, dtype=float)
+    shape = (num_envs,) + space.shape
+    if actions.shape != shape:
+        raise InputError(f"{who} actions must have shape {shape}, got {actions.shape}")
+    if not np.isfinite(actions).all():
+        row = int(np.flatnonzero(~np.isfinite(actions).all(axis=1))[0])
+        raise InputError(f"{who} action of env {row} must be finite, got {actions[row]}")
+    return actions
+
+
+def _rotate(matrix: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """matrix @ x_k for every row x_k, with the single env's matrix-vector product (bit for bit)."""
+    return np.matmul(matrix, x[..., None])[..., 0]
+
+
+class VectorGridEnv:
+    """K `GridEnv`s of one configuration stepped as one batch over a batched `GridPlant`.
+
+    Each env keeps what is its own: `GridEnv.reset` draws its initial state and its load and
+    noise streams (so a batch reset with seed s is exactly a single env's reset with seed s),
+    and its load source gives its R_load each step. The physics, the frames, the measurement
+    and the reward are computed for all K at once, as in `GridEnv.step` and `GridEnv._measure`.
+    """
+
+    n_tracked = GridEnv.n_tracked
+
+    def __init__(self, envs: Sequence[GridEnv]):
+        envs = list(envs)
+        if not envs:
+            raise InputError("VectorGridEnv needs at least one GridEnv")
+        first = envs[0]
+        for env in envs:
+            if not isinstance(env, GridEnv):
+                raise InputError(f"VectorGridEnv batches GridEnv only, got {type(env).__name__}")
+            if (env.params, env.episode_steps, env.reward_gamma, env.noise) != (
+                    first.params, first.episode_steps, first.reward_gamma, first.noise):
+                raise InputError("VectorGridEnv: all envs need the same params, episode_steps, reward_gamma and noise")
+        self.envs = envs
+        self.num_envs = len(envs)
+        self.params, self.episode_steps = first.params, first.episode_steps
+        self.reward_gamma, self.noise = first.reward_gamma, first.noise
+        self.single_observation_space = first.observation_space
+        self.single_action_space = first.action_space
+        self.v_ref_dq0 = first.v_ref_dq0
+        self._omega_ts = first._omega_ts
+        self.plant = GridPlant(first.params, batch_shape=(self.num_envs,))
+        self.steps = 0
+        self._set_angle(0.0)
+
+    @property
+    def unwrapped(self) -> "VectorGridEnv":
+        return self
+
+    def _set_angle(self, theta_rad: float) -> None:
+        # all envs are at the same step, so one angle (and one Park matrix) serves the batch
+        self.theta_rad = theta_rad
+        self._park, self._inverse_park = park_matrices(theta_rad)
+
+    def reset(self, *, seed: Sequence[int | None] | None = None):
+        seeds = [None] * self.num_envs if seed is None else list(seed)
+        if len(seeds) != self.num_envs:
+            raise InputError(f"VectorGridEnv.reset needs {self.num_envs} seeds, got {len(seeds)}")
+        results = [env.reset(seed=None if s is None else int(s)) for env, s in zip(self.envs, seeds)]
+        self.plant.reset(np.stack([env.plant.i_abc for env in self.envs]),
+                         np.stack([env.plant.v_abc for env in self.envs]))
+        self.steps = 0
+        self._set_angle(0.0)
+        self.pending_m_abc = np.zeros((self.num_envs, 3))
+        if self.noise:
+            # the rest of each env's noise stream for this episode, drawn at once: numpy's
+            # Generator gives the same numbers as one draw of 3 per step
+            self._noise_v = np.stack([env._noise_rng.normal(0.0, self.params.noise_std_v, (self.episode_steps, 3))
+                                      for env in self.envs])
+        obs = np.stack([obs for obs, _ in results])
+        infos = {key: np.stack([np.asarray(info[key]) for _, info in results]) for key in results[0][1]}
+        return obs, infos
+
+    def saturate(self, u_dq0: np.ndarray) -> np.ndarray:
+        """GridEnv.saturate for each row: per-phase clip in abc, seen back in dq0."""
+        return _rotate(self._park, clip_unit(_rotate(self._inverse_park, u_dq0)))
+
+    def step(self, actions: np.ndarray):
+        if self.steps >= self.episode_steps:
+            raise InputError("VectorGridEnv.step after the episodes ended; reset first")
+        actions = check_actions(actions, self.single_action_space, self.num_envs, "VectorGridEnv")
+        m_abc = clip_unit(_rotate(self._inverse_park, clip_unit(actions)))
+        applied, self.pending_m_abc = self.pending_m_abc, m_abc
+        r_load = np.array([env.load.next_ohm() for env in self.envs])
+        self.plant.step(applied, r_load[:, None])  # one balanced load per env, on all 3 phases
+        self.steps += 1
+        self._set_angle(self._omega_ts * self.steps)
+        obs, info = self._measure()
+        info["r_load_ohm"] = r_load
+        info["m_abc"] = applied
+        reward = info["reward_task"] * (1.0 - self.reward_gamma)
+        truncated = np.full(self.num_envs, self.steps >= self.episode_steps)
+        return obs, reward, np.zeros(self.num_envs, dtype=bool), truncated, info
+
+    def _measure(self) -> tuple[np.ndarray, dict]:
+        p = self.params
+        v_abc_measured = self.plant.v_abc
+        if self.noise:
+            v_abc_measured = v_abc_measured + self._noise_v[:, self.steps - 1]
+        signals_dq0 = np.stack([v_abc_measured, self.plant.v_abc, self.plant.i_abc], axis=1) @ self._park.T
+        v_dq0_measured, v_dq0, i_dq0 = signals_dq0[:, 0], signals_dq0[:, 1], signals_dq0[:, 2]
+        v_ref = np.broadcast_to(self.v_ref_dq0, v_dq0.shape)
+        obs = np.concatenate([i_dq0 / p.i_lim, v_dq0_measured / p.v_lim, v_ref / p.v_lim], axis=1).astype(np.float32)
+        rewards = voltage_tracking_reward(self.v_ref_dq0, signals_dq0[:, :2], p.v_lim, 0.0)
+        info = {
+            "i_dq0": i_dq0, "v_dq0": v_dq0, "v_measured_dq0": v_dq0_measured, "v_ref_dq0": v_ref,
+            "reward_task": rewards[:, 0], "reward_noise_free": rewards[:, 1],
+        }
+        return obs, info
+
+
+def action_penalties(u: np.ndarray, kappa: float, gamma: float) -> np.ndarray:
+    """envs.wrappers.action_penalty for each row of u: -kappa (1 - gamma)/m sum_i sqrt(|u_i|)."""
+    return -kappa * (1.0 - gamma) / u.shape[-1] * np.sqrt(np.abs(u)).sum(axis=-1)
+
+
+class VectorSecWrapper:
+    """SecWrapper for K envs: zeta has one row per env; the training step k is the batch's."""
+
+    def __init__(self, venv, config: SecConfig):
+        inner = venv.single_action_space
+        if not isinstance(inner, gym.spaces.Box) or len(inner.shape) != 1:
+            raise InputError("VectorSecWrapper needs a 1-d Box action space")
+        self.venv, self.config = venv, config
+        self.num_envs, self.n_tracked = venv.num_envs, venv.n_tracked
+        self.m = inner.shape[0]
+        self._low, self._high = inner.low.astype(float), inner.high.astype(float)
+        self.single_observation_space = venv.single_observation_space
+        self.single_action_space = gym.spaces.Box(-1.0, 1.0, shape=(2 * self.m,), dtype=np.float32)
+        self._saturate = getattr(venv, "saturate", None)
+        self.zeta = np.zeros((self.num_envs, self.m))
+        self.training_step = 0
+
+    @property
+    def unwrapped(self) -> VectorGridEnv:
+        return self.venv.unwrapped
+
+    def set_training_step(self, step: int) -> None:
+        self.training_step = int(step)
+
+    def reset(self, **kwargs):
+        self.zeta = np.zeros((self.num_envs, self.m))
+        obs, info = self.venv.reset(**kwargs)
+        info["action_memory"] = np.zeros((self.num_envs, 2 * self.m))
+        return obs, info
+
+    def step(self, actions: np.ndarray):
+        c, m = self.config, self.m
+        actions = clip_unit(check_actions(actions, self.single_action_space, self.num_envs, "VectorSecWrapper"))
+        u_p, u_i = actions[:, :m], actions[:, m:]
+        self.zeta = self.zeta + c.integrator_gain * u_i
+        u = u_p + self.zeta
+        u_applied = self._saturate(u) if self._saturate is not None else np.clip(u, self._low, self._high)
+        self.zeta = self.zeta + c.anti_windup_gain * (u_applied - u)  # anti-windup, zero unless saturated
+        obs, reward, terminated, truncated, info = self.venv.step(u_applied)
+
+        kappa_p = penalty_scale(c.penalty_p, c.penalty_p_decay_start, c.total_steps, self.training_step)
+        kappa_i = penalty_scale(c.penalty_i, c.penalty_i_decay_start, c.total_steps, self.training_step)
+        penalty_p = action_penalties(u_p, kappa_p, c.gamma)
+        penalty_i = action_penalties(u_i, kappa_i, c.gamma)
+        reward = (reward + penalty_p + penalty_i) / (1.0 + kappa_p + kappa_i)
+        self.training_step += 1
+        info.update(penalty_p=penalty_p, penalty_i=penalty_i, zeta=self.zeta.copy(),
+                    u_applied=u_applied, action_memory=np.concatenate([u_p, self.zeta], axis=1))
+        return obs, reward, terminated, truncated, info
+
+
+class VectorTrackingFeatures:
+    """TrackingFeatures for K envs: [plant obs, e = (y* - y)/2, action memory, past y], per row."""
+
+    def __init__(self, venv, past_measurements: int = 5):
+        if past_measurements < 0:
+            raise InputError(f"past_measurements must be >= 0, got {past_measurements}")
+        self.venv = venv
+        self.num_envs = venv.num_envs
+        self.xi = int(past_measurements)
+        self.r = int(venv.n_tracked)
+        self.n_memory = int(venv.single_action_space.shape[0])
+        n_plant = venv.single_observation_space.shape[0]
+        size = n_plant + self.r + self.n_memory + self.r * self.xi
+        self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(size,), dtype=np.float32)
+        self.single_action_space = venv.single_action_space
+        self._clear()
+
+    def _clear(self) -> None:
+        self._memory = np.zeros((self.num_envs, self.n_memory))
+        self._past = np.zeros((self.num_envs, self.r * self.xi))
+
+    @property
+    def unwrapped(self) -> VectorGridEnv:
+        return self.venv.unwrapped
+
+    def set_training_step(self, step: int) -> None:
+        if hasattr(self.venv, "set_training_step"):
+            self.venv.set_training_step(step)
+
+    def reset(self, **kwargs):
+        obs, info = self.venv.reset(**kwargs)
+        self._clear()
+        return self._features(obs), info
+
+    def step(self, actions: np.ndarray):
+        obs, reward, terminated, truncated, info = self.venv.step(actions)
+        self._memory = info["action_memory"] if "action_memory" in info else clip_unit(np.asarray(actions, dtype=float))
+        return self._features(obs), reward, terminated, truncated, info
+
+    def _features(self, obs: np.ndarray) -> np.ndarray:
+        r = self.r
+        y, y_ref = obs[:, -2 * r: -r], obs[:, -r:]
+        features = np.concatenate([obs, (y_ref - y) / 2.0, self._memory, self._past], axis=1).astype(np.float32)
+        if self.xi:
+            # shift in the current measurement: it is "past" from the next step on
+            self._past = np.concatenate([y, self._past[:, :-r]], axis=1)
+        return features
+
+
+def wrap_for_agent(venv: VectorGridEnv, *, past_measurements: int, sec: SecConfig | None):
+    """The batched envs.factory.wrap_for_agent: SEC (if `sec` is given) under the features."""
+    if sec is not None:
+        venv = VectorSecWrapper(venv, sec)
+    return VectorTrackingFeatures(venv, past_measurements=past_measurements)

@@ -1,0 +1,509 @@
+"""Batched multi-seed DDPG: K seeded agents of one configuration trained as one computation.
+
+This is stable-baselines3's DDPG as `hpo.agents.build_model` builds it, detail for detail (SB3
+2.x: OffPolicyAlgorithm.learn / collect_rollouts / _sample_action / _store_transition,
+TD3.train with DDPG's settings, ReplayBuffer.sample, OrnsteinUhlenbeckActionNoise), for K
+seeds at once (issue 12). Seed k is the agent SB3 trains with seed k:
+  * initial weights: SB3's model for seed k is built and its weights are stacked;
+  * random streams, drawn in SB3's order: numpy's legacy RandomState(k) (SB3 seeds the global
+    one) gives the OU noise (one normal per action dimension per env step) and the minibatch
+    indices (per gradient step); a Box seeded k gives the uniform warm-up actions; the env is
+    reset with seed k first, then continues its own stream (DummyVecEnv);
+  * each env step: a uniform action while k < learning_starts, else the actor's; SB3's
+    scale/unscale round trip, + OU noise, clipped to [-1, 1]; the transition is stored with
+    next_obs = the terminal observation and done = terminated, so a truncated episode
+    bootstraps (SB3's timeout handling); the noise restarts from 0 with each episode;
+  * every train_freq env steps, once k > learning_starts: the learning rate of the schedule at
+    progress 1 - k/N, then as many gradient steps as env steps were collected
+    (gradient_steps = -1), each: critic to r + (1 - done) gamma Q'(s', mu'(s')), actor to
+    max Q(s, mu(s)), Polyak update of the critic's then the actor's target;
+  * the SEC penalty schedule kappa(k) on the global step k (as hpo.training.SecSchedule).
+
+Stacking: a layer is W (K, out, in) and b (K, out); products over the seed axis are batched
+matmuls (`stacked_linear`). The optimisers are torch.optim's over the stacked tensors: Adam,
+RMSprop and SGD are elementwise with a step count common to all seeds (every seed updates at
+the same steps), so one optimiser over stacked tensors is K independent optimisers. Losses are
+summed over seeds; the gradient of the sum with respect to seed k's parameters is seed k's own.
+
+Each seed ends as a normal run directory (hpo.training.RunDirectory: config.json, curve.csv,
+model.zip, status.json) holding a normal SB3 model, so `sec-hpo evaluate --agent DIR` works.
+The grid benchmark only (its plant is batched: envs.vector); DDPG only; no checkpoints.
+"""
+from __future__ import annotations
+
+import copy
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+import torch
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.utils import polyak_update
+from torch import nn
+
+from envs import vector
+from envs.errors import InputError
+from envs.factory import make_plant_env
+from envs.testcases import TestCase, TestResult
+from hpo import agents, schema
+from hpo.training import CURVE_COLUMNS, RunDirectory, TrainingDiverged
+
+BATCHED_BENCHMARKS = ("grid",)
+BATCHED_ALGOS = ("ddpg",)
+
+
+# --- stacked networks ----------------------------------------------------------------------------
+
+def stacked_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """nn.Linear for each seed: x (K, B, in), weight (K, out, in), bias (K, out) -> (K, B, out).
+
+    A layer with one output is computed as W x^T: that is the product order torch's nn.Linear
+    takes for one output on the CPU, so seed k's numbers do not depend on K and equal SB3's
+    (measured bit for bit; the other order rounds differently).
+    """
+    if weight.shape[1] == 1:
+        return torch.baddbmm(bias[:, :, None], weight, x.transpose(1, 2)).transpose(1, 2)
+    return torch.baddbmm(bias[:, None, :], x, weight.transpose(1, 2))
+
+
+class StackedMLP:
+    """K copies of one SB3 MLP (Linear, LeakyReLU(slope), ..., Linear[, Tanh]) as stacked tensors.
+
+    `names` are the SB3 state-dict keys of the layers (e.g. "actor.mu.0"), so a seed's weights
+    go back into its SB3 policy unchanged.
+    """
+
+    def __init__(self, names: list[str], weights: list[torch.Tensor], biases: list[torch.Tensor],
+                 slope: float, squash: bool):
+        self.names, self.weights, self.biases = names, weights, biases
+        self.slope, self.squash = slope, squash
+
+    @classmethod
+    def from_policies(cls, policies: Sequence[nn.Module], prefix: str, slope: float, squash: bool,
+                      device: str) -> "StackedMLP":
+        module = policies[0].get_submodule(prefix)
+        names = [f"{prefix}.{name}" for name, layer in module.named_modules() if isinstance(layer, nn.Linear)]
+        states = [policy.state_dict() for policy in policies]
+
+        def stack(key: str) -> torch.Tensor:
+            return torch.stack([state[key] for state in states]).to(device).requires_grad_(True)
+
+        return cls(names, [stack(f"{n}.weight") for n in names], [stack(f"{n}.bias") for n in names], slope, squash)
+
+    def parameters(self) -> list[torch.Tensor]:
+        """In SB3's order (weight, bias per layer), as module.parameters() lists them."""
+        return [p for pair in zip(self.weights, self.biases) for p in pair]
+
+    def __call__(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
+        """x (K, B, in) -> (K, B, out); `detach`: no gradient to these parameters (only to x)."""
+        last = len(self.weights) - 1
+        for j, (weight, bias) in enumerate(zip(self.weights, self.biases)):
+            if detach:
+                weight, bias = weight.detach(), bias.detach()
+            x = stacked_linear(x, weight, bias)
+            if j < last:
+                x = torch.nn.functional.leaky_relu(x, self.slope)
+        return torch.tanh(x) if self.squash else x
+
+    def state_dict(self, k: int) -> dict[str, torch.Tensor]:
+        out = {}
+        for name, weight, bias in zip(self.names, self.weights, self.biases):
+            out[f"{name}.weight"] = weight[k].detach().cpu().clone()
+            out[f"{name}.bias"] = bias[k].detach().cpu().clone()
+        return out
+
+
+def optimizer_state(optimizer: torch.optim.Optimizer, params: list[torch.Tensor], k: int,
+                    template: dict[str, Any]) -> dict[str, Any]:
+    """Seed k's slice of a stacked optimizer's state, in the layout of `template` (its SB3
+    optimizer's state_dict), so that a saved model resumes with its own moments."""
+    state = {}
+    for index, param in enumerate(params):
+        state[index] = {key: value[k].detach().cpu().clone() if value.shape[:1] == param.shape[:1] and value.ndim else
+                        value.detach().cpu().clone() if torch.is_tensor(value) else value
+                        for key, value in optimizer.state.get(param, {}).items()}
+    groups = [{**group, "lr": optimizer.param_groups[0]["lr"]} for group in template["param_groups"]]
+    return {"state": {i: s for i, s in state.items() if s}, "param_groups": groups}
+
+
+# --- per-seed random streams, noise and replay ------------------------------------------------------
+
+class BatchedOUNoise:
+    """SB3's OrnsteinUhlenbeckActionNoise for each seed, each drawing from its own RandomState.
+
+    x <- x + theta (mu - x) dt + sigma sqrt(dt) N(0, 1), mu = 0, in float64; returned as float32.
+    """
+
+    def __init__(self, rngs: list[np.random.RandomState], n_actions: int, theta: float, sigma: float, dt: float):
+        self.rngs, self.n_actions = rngs, n_actions
+        self._theta, self._dt = theta, dt
+        self._mu, self._sigma = np.zeros(n_actions), np.full(n_actions, sigma)
+        self.noise_prev = np.zeros((len(rngs), n_actions))
+
+    def __call__(self) -> np.ndarray:
+        normal = np.stack([rng.normal(size=self.n_actions) for rng in self.rngs])
+        noise = (self.noise_prev + self._theta * (self._mu - self.noise_prev) * self._dt
+                 + self._sigma * np.sqrt(self._dt) * normal)
+        self.noise_prev = noise
+        return noise.astype(np.float32)
+
+    def reset(self) -> None:
+        self.noise_prev = np.zeros_like(self.noise_prev)
+
+
+class BatchedReplayBuffer:
+    """One replay buffer per seed, as tensors with a seed axis: (K, capacity, ...).
+
+    `done` holds SB3's dones * (1 - timeouts), i.e. terminated: a truncation is not terminal.
+    """
+
+    def __init__(self, num_seeds: int, capacity: int, obs_dim: int, action_dim: int, device: str):
+        def zeros(*shape):
+            return torch.zeros((num_seeds, capacity) + shape, dtype=torch.float32, device=device)
+
+        self.capacity = capacity
+        self.obs, self.next_obs = zeros(obs_dim), zeros(obs_dim)
+        self.actions, self.rewards, self.dones = zeros(action_dim), zeros(1), zeros(1)
+        self.pos, self.full = 0, False
+        self._seed_rows = torch.arange(num_seeds, device=device)[:, None]
+
+    def __len__(self) -> int:
+        return self.capacity if self.full else self.pos
+
+    def add(self, obs, next_obs, actions, rewards, dones) -> None:
+        """One transition per seed (numpy arrays with a leading seed axis)."""
+        for field, value in ((self.obs, obs), (self.next_obs, next_obs), (self.actions, actions),
+                             (self.rewards, rewards[:, None]), (self.dones, dones[:, None])):
+            field[:, self.pos] = torch.as_tensor(np.asarray(value, dtype=np.float32), device=field.device)
+        self.pos += 1
+        if self.pos == self.capacity:
+            self.full, self.pos = True, 0
+
+    def sample_indices(self, rngs: list[np.random.RandomState], batch_size: int) -> np.ndarray:
+        """SB3's ReplayBuffer.sample draws, per seed: the rows, then the env column of its one env."""
+        rows = []
+        for rng in rngs:
+            rows.append(rng.randint(0, len(self), size=batch_size))
+            rng.randint(0, high=1, size=batch_size)  # the env index (n_envs = 1), drawn as SB3 does
+        return np.stack(rows)
+
+    def get(self, indices: np.ndarray):
+        idx = torch.as_tensor(indices, device=self.obs.device)
+        rows = self._seed_rows
+        return self.obs[rows, idx], self.actions[rows, idx], self.next_obs[rows, idx], \
+            self.dones[rows, idx], self.rewards[rows, idx]
+
+
+# --- the learner ------------------------------------------------------------------------------------
+
+class BatchedDDPG:
+    """Stacked actor, critic and targets of K seeds and the DDPG update (TD3.train, DDPG settings)."""
+
+    def __init__(self, policies: Sequence[nn.Module], config: dict[str, Any], device: str = "cpu"):
+        self.device = device
+        self.gamma, self.tau = config["gamma"], config["tau"]
+        actor_slope, critic_slope = config["actor_slope"], config["critic_slope"]
+        self.actor = StackedMLP.from_policies(policies, "actor.mu", actor_slope, True, device)
+        self.actor_target = StackedMLP.from_policies(policies, "actor_target.mu", actor_slope, True, device)
+        self.critic = StackedMLP.from_policies(policies, "critic.qf0", critic_slope, False, device)
+        self.critic_target = StackedMLP.from_policies(policies, "critic_target.qf0", critic_slope, False, device)
+        optimizer_class = agents.OPTIMIZERS[config["optimizer"]]
+        # the lr is set from the schedule before every update, as SB3 does
+        self.actor_optimizer = optimizer_class(self.actor.parameters(), lr=config["learning_rate"])
+        self.critic_optimizer = optimizer_class(self.critic.parameters(), lr=config["learning_rate"])
+        self.n_updates = 0
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Deterministic actions (K, m) for observations (K, obs_dim), float32."""
+        with torch.no_grad():
+            x = torch.as_tensor(obs, dtype=torch.float32, device=self.device)[:, None, :]
+            return self.actor(x)[:, 0].cpu().numpy()
+
+    def set_learning_rate(self, lr: float) -> None:
+        for optimizer in (self.actor_optimizer, self.critic_optimizer):
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+
+    def update(self, obs, actions, next_obs, dones, rewards) -> tuple[torch.Tensor, torch.Tensor]:
+        """One gradient step of every seed on its minibatch (K, B, ...); per-seed losses (K,)."""
+        self.n_updates += 1
+        with torch.no_grad():
+            next_actions = self.actor_target(next_obs).clamp(-1, 1)
+            next_q = self.critic_target(torch.cat([next_obs, next_actions], dim=-1))
+            target_q = rewards + (1 - dones) * self.gamma * next_q
+        current_q = self.critic(torch.cat([obs, actions], dim=-1))
+        critic_losses = ((current_q - target_q) ** 2).mean(dim=(1, 2))
+        self.critic_optimizer.zero_grad()
+        critic_losses.sum().backward()
+        self.critic_optimizer.step()
+
+        # the critic's weights are constants of the actor's loss: only its input carries a gradient
+        actor_losses = -self.critic(torch.cat([obs, self.actor(obs)], dim=-1), detach=True).mean(dim=(1, 2))
+        self.actor_optimizer.zero_grad()
+        actor_losses.sum().backward()
+        self.actor_optimizer.step()
+        polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+        polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
+        return critic_losses.detach(), actor_losses.detach()
+
+    def policy_state_dict(self, k: int) -> dict[str, torch.Tensor]:
+        state = {}
+        for net in (self.actor, self.actor_target, self.critic, self.critic_target):
+            state.update(net.state_dict(k))
+        return state
+
+
+# --- training ---------------------------------------------------------------------------------------
+
+def run_name(spec: schema.RunSpec, seed: int) -> str:
+    """A seed's run directory under out_root (the run-name rule of issue 8, hpo.runs.run_id)."""
+    return f"{spec.benchmark}-{spec.method}-{spec.algo}-seed{seed}"
+
+
+def check_batch(spec: schema.RunSpec, seeds: Sequence[int]) -> list[int]:
+    if spec.benchmark not in BATCHED_BENCHMARKS:
+        raise InputError(f"the batched engine trains benchmark {', '.join(BATCHED_BENCHMARKS)} only, got "
+                         f"{spec.benchmark!r} (its plant steps one env at a time; use the sb3 engine)")
+    if spec.algo not in BATCHED_ALGOS:
+        raise InputError(f"the batched engine trains algo {', '.join(BATCHED_ALGOS)} only, got {spec.algo!r}")
+    seeds = list(seeds)
+    if not seeds:
+        raise InputError("seeds: give at least one seed")
+    for seed in seeds:
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise InputError(f"seed = {seed!r} must be an integer >= 0")
+    if len(set(seeds)) != len(seeds):
+        raise InputError(f"seeds must be distinct, got {seeds}")
+    return [int(s) for s in seeds]
+
+
+def make_vector_training_env(spec: schema.RunSpec, num_seeds: int):
+    """The batched agents.make_training_env: K grid envs, SEC (sec-ddpg), features."""
+    config = spec.config
+    plants = [make_plant_env(spec.benchmark, episode_steps=config["episode_steps"], reward_gamma=config["gamma"])
+              for _ in range(num_seeds)]
+    return vector.wrap_for_agent(vector.VectorGridEnv(plants), past_measurements=config["past_measurements"],
+                                 sec=agents.sec_config(config, spec.method, spec.steps))
+
+
+def build_sb3_model(spec: schema.RunSpec, seed: int, device: str) -> OffPolicyAlgorithm:
+    env = agents.make_training_env(spec.benchmark, spec.config, spec.method, spec.steps)
+    return agents.build_model(spec.config, env, algo=spec.algo, seed=seed, total_steps=spec.steps, device=device)
+
+
+class BatchedCurves:
+    """hpo.training.LearningCurve for K seeds: one row per finished episode and seed."""
+
+    _SUMMED = ("reward", "reward_task", "reward_noise_free", "penalty_p", "penalty_i")
+
+    def __init__(self, num_seeds: int):
+        self.rows: list[list[dict[str, float]]] = [[] for _ in range(num_seeds)]
+        self._sums = {key: np.zeros(num_seeds) for key in self._SUMMED}
+        self._length = 0
+
+    def step(self, rewards: np.ndarray, info: dict, done: bool, step: int) -> None:
+        zeros = np.zeros(len(self.rows))
+        self._sums["reward"] += rewards
+        self._sums["reward_task"] += info["reward_task"]
+        self._sums["reward_noise_free"] += info["reward_noise_free"]
+        self._sums["penalty_p"] += info.get("penalty_p", zeros)
+        self._sums["penalty_i"] += info.get("penalty_i", zeros)
+        self._length += 1
+        if done:
+            for k, rows in enumerate(self.rows):
+                row = {"episode": len(rows) + 1, "step": step, "length": self._length}
+                row.update({key: float(sums[k]) / self._length for key, sums in self._sums.items()})
+                rows.append(row)
+            self._sums = {key: np.zeros(len(self.rows)) for key in self._SUMMED}
+            self._length = 0
+
+    def frame(self, k: int) -> pd.DataFrame:
+        return pd.DataFrame(self.rows[k], columns=list(CURVE_COLUMNS))
+
+
+@dataclass
+class BatchedTraining:
+    """Everything train_batched needs between the env loop and the run directories."""
+
+    spec: schema.RunSpec
+    seeds: list[int]
+    learner: BatchedDDPG
+    curves: BatchedCurves
+    num_timesteps: int = 0
+    episodes: int = 0
+
+
+def train_batched(spec: schema.RunSpec, seeds: list[int], out_root: str | Path | None, device: str = "cpu",
+                  progress: bool = True, torch_threads: int = 1) -> list[Path]:
+    """Train one agent per seed of `spec` as one batch; one run directory per seed under out_root.
+
+    Returns the run directories (empty with out_root None; `fit_batched` gives the learner).
+    Raises TrainingDiverged naming the seeds on a non-finite action, reward or loss.
+    """
+    seeds = check_batch(spec, seeds)
+    runs = []
+    if out_root is not None:
+        runs = [RunDirectory(Path(out_root) / run_name(spec, seed)) for seed in seeds]
+        for run in runs:
+            if run.exists():
+                raise InputError(f"{run.path} already holds a training run; choose another --out")
+    torch.set_num_threads(torch_threads)
+    for run, seed in zip(runs, seeds):
+        record = {"benchmark": spec.benchmark, "method": spec.method, "algo": spec.algo, "seed": seed,
+                  "steps": spec.steps, "config": spec.config}
+        run.create(record, torch_threads=torch_threads, device=device, engine="batched", batch_seeds=seeds)
+    start = time.perf_counter()
+    training = fit_batched(spec, seeds, device=device, progress=progress)
+    wall_s = time.perf_counter() - start
+    for k, (run, seed) in enumerate(zip(runs, seeds)):
+        status = {"steps_done": training.num_timesteps, "finished": True, "episodes": training.episodes,
+                  "wall_s": round(wall_s, 3), "steps_per_s": round(training.num_timesteps / max(wall_s, 1e-9), 2),
+                  "engine": "batched", "batch_size": len(seeds)}
+        run.finish(to_sb3_model(training, k, device), training.curves.frame(k), status)
+    return [run.path for run in runs]
+
+
+def fit_batched(spec: schema.RunSpec, seeds: list[int], device: str = "cpu", progress: bool = False) -> BatchedTraining:
+    """The training loop (SB3's learn with train_freq (f, "step") and gradient_steps = -1)."""
+    seeds = check_batch(spec, seeds)
+    config, total = spec.config, spec.steps
+    # SB3's initial weights of each seed; one policy also serves its action (un)scaling
+    policies = [build_sb3_model(spec, seed, "cpu").policy for seed in seeds]
+    template = policies[0]
+    learner = BatchedDDPG(policies, config, device)
+    del policies
+
+    venv = make_vector_training_env(spec, len(seeds))
+    action_dim = venv.single_action_space.shape[0]
+    warmup_spaces = [copy.deepcopy(venv.single_action_space) for _ in seeds]
+    for space, seed in zip(warmup_spaces, seeds):
+        space.seed(seed)
+    rngs = [np.random.RandomState(seed) for seed in seeds]
+    noise = BatchedOUNoise(rngs, action_dim, config["noise_stiffness"], config["noise_diffusion"],
+                           venv.unwrapped.params.ts_s)
+    buffer = BatchedReplayBuffer(len(seeds), schema.buffer_samples(config["buffer_size"], total),
+                                 venv.single_observation_space.shape[0], action_dim, device)
+    schedule = agents.learning_rate_schedule(config)
+    training = BatchedTraining(spec, seeds, learner, BatchedCurves(len(seeds)))
+
+    bar = None
+    if progress:
+        import sys
+
+        from tqdm import tqdm
+        bar = tqdm(total=total, desc=f"{spec.benchmark} {spec.method} seeds {seeds[0]}..{seeds[-1]} (batched)",
+                   unit="step", dynamic_ncols=True, file=sys.stderr)
+    obs, _ = venv.reset(seed=seeds)
+    train_freq, learning_starts = config["train_freq"], config["learning_starts"]
+    t = 0
+    progress_remaining = 1.0
+    while t < total:
+        for _ in range(train_freq):
+            # _sample_action
+            if t < learning_starts:
+                unscaled = np.stack([space.sample() for space in warmup_spaces])
+            else:
+                unscaled = template.unscale_action(learner.act(obs))
+            scaled = np.clip(template.scale_action(unscaled) + noise(), -1, 1)
+            actions = template.unscale_action(scaled)
+            _check_finite(actions, "action", seeds, t)
+            venv.set_training_step(t)
+            new_obs, rewards, terminated, truncated, info = venv.step(actions)
+            _check_finite(rewards, "reward", seeds, t)
+            t += 1
+            rewards32 = rewards.astype(np.float32)  # DummyVecEnv's reward buffer is float32
+            done = bool(truncated[0] or terminated[0])  # lockstep: all episodes end together
+            training.curves.step(rewards32, info, done, t)
+            # _store_transition: next_obs is the terminal observation; done = terminated only
+            buffer.add(obs, new_obs, scaled, rewards32, terminated & ~truncated)
+            obs = new_obs
+            if done:
+                training.episodes += 1
+                obs, _ = venv.reset()
+                noise.reset()
+            progress_remaining = 1.0 - float(t) / float(total)
+            if bar is not None:
+                bar.update(1)
+        if t > learning_starts:
+            learner.set_learning_rate(float(schedule(progress_remaining)))
+            for _ in range(train_freq):
+                batch = buffer.get(buffer.sample_indices(rngs, config["batch_size"]))
+                critic_losses, actor_losses = learner.update(*batch)
+            _check_finite(torch.cat([critic_losses, actor_losses]).cpu().numpy().reshape(2, -1).max(0),
+                          "loss", seeds, t)
+    if bar is not None:
+        bar.close()
+    training.num_timesteps = t
+    return training
+
+
+def _check_finite(values: np.ndarray, what: str, seeds: list[int], step: int) -> None:
+    finite = np.isfinite(np.asarray(values, dtype=float).reshape(len(seeds), -1)).all(axis=1)
+    if not finite.all():
+        bad = [seed for seed, ok in zip(seeds, finite) if not ok]
+        raise TrainingDiverged(f"seeds {bad}: non-finite {what} (after {step} steps)")
+
+
+def to_sb3_model(training: BatchedTraining, k: int, device: str = "cpu") -> OffPolicyAlgorithm:
+    """Seed k as the SB3 model SB3 would have trained: weights, optimiser state, counters."""
+    spec, learner = training.spec, training.learner
+    model = build_sb3_model(spec, training.seeds[k], device)
+    model.policy.load_state_dict(learner.policy_state_dict(k))
+    for stacked, net, optimizer in ((learner.actor, model.actor, learner.actor_optimizer),
+                                    (learner.critic, model.critic, learner.critic_optimizer)):
+        net.optimizer.load_state_dict(optimizer_state(optimizer, stacked.parameters(), k,
+                                                      net.optimizer.state_dict()))
+    model.num_timesteps = training.num_timesteps
+    model._n_updates = learner.n_updates
+    model._episode_num = training.episodes
+    model._current_progress_remaining = 1.0 - float(training.num_timesteps) / float(spec.steps)
+    return model
+
+
+# --- batched evaluation -----------------------------------------------------------------------------
+
+def evaluate_batched(model: OffPolicyAlgorithm, run_config: dict[str, Any], test_case: TestCase) -> TestResult:
+    """hpo.evaluation.evaluate_model with the test case's episodes run as one batch.
+
+    The episodes' plant envs come from the test case itself (make_env, one per episode seed) and
+    are stepped by VectorGridEnv under the agent's batched stack (SEC without penalties, the
+    trained xi); the metrics are those TestCase.run computes.
+    """
+    if test_case.benchmark not in BATCHED_BENCHMARKS:
+        raise InputError(f"batched evaluation runs benchmark {', '.join(BATCHED_BENCHMARKS)} only, "
+                         f"got {test_case.benchmark!r}")
+    config = run_config["config"]
+    seeds = list(test_case.episode_seeds)
+    venv = vector.wrap_for_agent(vector.VectorGridEnv([test_case.make_env() for _ in seeds]),
+                                 past_measurements=config["past_measurements"],
+                                 sec=agents.sec_config(config, run_config["method"], total_steps=0))
+    obs, _ = venv.reset(seed=seeds)
+    policy = model.policy
+    rewards, noise_free = [], []
+    done = False
+    while not done:
+        action = policy_actions(policy, obs)
+        obs, _, terminated, truncated, info = venv.step(action)
+        done = bool(terminated[0] or truncated[0])
+        rewards.append(info["reward_task"])
+        noise_free.append(info["reward_noise_free"])
+    rewards, noise_free = np.array(rewards).T, np.array(noise_free).T
+    first = rewards[0]
+    return TestResult(
+        test_case=test_case.name,
+        mean_reward=float(np.mean([test_case.metric(r) for r in rewards])),
+        mean_reward_noise_free=float(np.mean([test_case.metric(r) for r in noise_free])),
+        window_rewards={name: float(first[a:b].mean()) for name, (a, b) in test_case.windows.items()},
+    )
+
+
+def policy_actions(policy: nn.Module, obs: np.ndarray) -> np.ndarray:
+    """AgentController's deterministic action for each row of obs (E, obs_dim)."""
+    with torch.no_grad():
+        action = policy(torch.as_tensor(obs, dtype=torch.float32), deterministic=True)
+    return policy.unscale_action(action.cpu().numpy())
