@@ -468,7 +468,7 @@ def to_sb3_model(training: BatchedTraining, k: int, device: str = "cpu") -> OffP
 # --- batched evaluation -----------------------------------------------------------------------------
 
 def evaluate_batched(model: OffPolicyAlgorithm, run_config: dict[str, Any], test_case: TestCase) -> TestResult:
-    """hpo.evaluation.evaluate_model with the test case's episodes run as one batch.
+    """hpo.evaluation.evaluate_model with the test case's episodes run as one batch (DDPG/TD3).
 
     The episodes' plant envs come from the test case itself (make_env, one per episode seed) and
     are stepped by VectorGridEnv under the agent's batched stack (SEC without penalties, the
@@ -503,7 +503,14 @@ def evaluate_batched(model: OffPolicyAlgorithm, run_config: dict[str, Any], test
 
 
 def policy_actions(policy: nn.Module, obs: np.ndarray) -> np.ndarray:
-    """AgentController's deterministic action for each row of obs (E, obs_dim)."""
+    """AgentController's deterministic action for each row of obs (E, obs_dim), bit for bit.
+
+    The linear layers run row by row: for a batch torch picks another matmul kernel, whose
+    float32 rounding the closed loop would carry into the metrics (~1e-9 over the HPO set).
+    Activations are elementwise and run on the whole batch.
+    """
+    x = torch.as_tensor(obs, dtype=torch.float32)
     with torch.no_grad():
-        action = policy(torch.as_tensor(obs, dtype=torch.float32), deterministic=True)
-    return policy.unscale_action(action.cpu().numpy())
+        for layer in policy.actor.mu:
+            x = torch.cat([layer(row) for row in x.split(1)]) if isinstance(layer, nn.Linear) else layer(x)
+    return policy.unscale_action(x.cpu().numpy())

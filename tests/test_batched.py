@@ -1,0 +1,184 @@
+"""The batched multi-seed engine (hpo.batched, envs.vector) against its specification: the
+single envs and stable-baselines3's DDPG. Tiny networks, a few hundred steps.
+
+Tolerance of the agent comparisons: FLOAT32 (atol 1e-6, rtol 1e-5 on parameters of size
+~0.01-1). The engine does SB3's float32 arithmetic op for op; what may differ is only the
+summation order inside a matrix product (which BLAS kernel torch picks for a batched product,
+on another CPU or a GPU), i.e. a few float32 ulps (1.2e-7 relative) per product, which Adam's
+normalised steps (each at most ~lr = 3.75e-4) carry over 100-500 updates without amplifying
+them to more than ~1e-6. On the development CPU the update comparisons come out bit for bit
+(0.0); the full training runs differ by ~1e-7 (the actor's single-row rollout product).
+"""
+import numpy as np
+import pytest
+import torch
+from stable_baselines3.common.logger import configure
+
+from envs.errors import InputError
+from envs.factory import wrap_for_agent
+from envs.grid import GridEnv
+from envs.testcases import get_test_case
+from envs.wrappers import SecConfig
+from envs import vector
+from hpo import batched, evaluation, schema
+from hpo.training import train
+
+FLOAT32 = dict(atol=1e-6, rtol=1e-5)
+TINY = {"actor_layers": 1, "actor_neurons": 16, "critic_layers": 2, "critic_neurons": 16,
+        "batch_size": 32, "episode_steps": 100, "learning_starts": 100, "train_freq": 2}
+
+
+def tiny_spec(method="sec-ddpg", steps=600, **config):
+    return schema.RunSpec("grid", method, "ddpg", steps, {**TINY, **config})
+
+
+def assert_same_parameters(expected: dict, actual: dict):
+    assert expected.keys() == actual.keys()
+    for key in expected:
+        np.testing.assert_allclose(actual[key].numpy(), expected[key].numpy(), err_msg=key, **FLOAT32)
+
+
+# --- the batched env --------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("sec", [SecConfig(0.31, 0.66, 1.48, 1.13, 0.23, 0.55, 0.946, total_steps=120), None],
+                         ids=["sec", "plain"])
+def test_vector_env_equals_k_single_envs_fed_the_same_actions(sec):
+    seeds, steps = [3, 5, 8], 40
+    singles = [wrap_for_agent(GridEnv(episode_steps=steps), past_measurements=5, sec=sec) for _ in seeds]
+    venv = vector.wrap_for_agent(vector.VectorGridEnv([GridEnv(episode_steps=steps) for _ in seeds]),
+                                 past_measurements=5, sec=sec)
+    rng = np.random.default_rng(0)
+    width = venv.single_action_space.shape[0]
+    for episode in range(2):  # the second reset continues each env's own stream
+        reset_seeds = seeds if episode == 0 else [None] * len(seeds)
+        expected = np.stack([env.reset(seed=s)[0] for env, s in zip(singles, reset_seeds)])
+        np.testing.assert_array_equal(venv.reset(seed=reset_seeds)[0], expected)
+        for t in range(steps):
+            actions = rng.uniform(-1.3, 1.3, (len(seeds), width)).astype(np.float32)  # saturates often
+            if sec is not None:
+                for env in singles:
+                    env.env.set_training_step(episode * steps + t)
+            venv.set_training_step(episode * steps + t)
+            results = [env.step(a) for env, a in zip(singles, actions)]
+            obs, rewards, terminated, truncated, info = venv.step(actions)
+            # the batched ZOH coefficients come from numpy, the single env's from cmath: ~1e-15 apart
+            np.testing.assert_allclose(obs, np.stack([r[0] for r in results]), rtol=1e-6, atol=1e-7)
+            np.testing.assert_allclose(rewards, [r[1] for r in results], rtol=1e-12, atol=1e-14)
+            for key in ("reward_task", "reward_noise_free", "v_dq0", "i_dq0", "m_abc"):
+                np.testing.assert_allclose(info[key], np.stack([r[4][key] for r in results]), rtol=1e-12,
+                                           atol=1e-12, err_msg=key)
+            assert list(truncated) == [r[3] for r in results] and not terminated.any()
+
+
+def test_vector_env_refuses_bad_actions_and_mixed_envs():
+    venv = vector.VectorGridEnv([GridEnv(episode_steps=5) for _ in range(2)])
+    venv.reset(seed=[0, 1])
+    with pytest.raises(InputError, match=r"shape \(2, 3\)"):
+        venv.step(np.zeros(3))
+    with pytest.raises(InputError, match="env 1 must be finite"):
+        venv.step(np.array([[0.0, 0.0, 0.0], [np.nan, 0.0, 0.0]]))
+    with pytest.raises(InputError, match="same params"):
+        vector.VectorGridEnv([GridEnv(episode_steps=5), GridEnv(episode_steps=6)])
+
+
+# --- the engine against SB3 -------------------------------------------------------------------------
+
+def test_engine_updates_match_sb3_ddpg():
+    """K = 1, the same initial weights, replay contents and minibatch indices: 100 updates."""
+    spec = tiny_spec(steps=10_000)
+    model = batched.build_sb3_model(spec, seed=4, device="cpu")
+    learner = batched.BatchedDDPG([model.policy], spec.config)   # copies the initial weights
+
+    rng = np.random.default_rng(1)
+    n, obs_dim, action_dim = 500, model.observation_space.shape[0], model.action_space.shape[0]
+    data = dict(obs=rng.normal(size=(n, obs_dim)), next_obs=rng.normal(size=(n, obs_dim)),
+                actions=rng.uniform(-1, 1, (n, action_dim)), rewards=rng.uniform(-0.1, 0, n),
+                dones=(rng.random(n) < 0.1).astype(float))
+    buffer = batched.BatchedReplayBuffer(1, n, obs_dim, action_dim, "cpu")
+    for j in range(n):
+        model.replay_buffer.add(data["obs"][j], data["next_obs"][j], data["actions"][j], data["rewards"][j:j + 1],
+                                data["dones"][j:j + 1], [{}])
+        buffer.add(*(data[key][None, j] for key in ("obs", "next_obs", "actions", "rewards", "dones")))
+
+    model.set_logger(configure(None, []))
+    model._current_progress_remaining = 0.7   # step fraction 0.3: inside the lr decay (0.275 to 0.324)
+    np.random.seed(11)                        # SB3 samples its minibatches from numpy's global stream
+    model.train(gradient_steps=100, batch_size=spec.config["batch_size"])
+
+    learner.set_learning_rate(model.lr_schedule(0.7))
+    indices_rng = [np.random.RandomState(11)]
+    for _ in range(100):
+        learner.update(*buffer.get(buffer.sample_indices(indices_rng, spec.config["batch_size"])))
+    assert_same_parameters(model.policy.state_dict(), learner.policy_state_dict(0))
+    assert model._n_updates == learner.n_updates == 100
+
+
+@pytest.mark.parametrize("method", ["sec-ddpg", "ddpg"])
+def test_engine_training_reproduces_sb3_training(method):
+    """The whole loop with K = 1 (warm-up, OU noise, truncation, lr and SEC schedules): 600
+    steps, 500 gradient steps, against hpo.training.train with the same seed."""
+    spec = tiny_spec(method)
+    reference = train(dict(spec.config), benchmark="grid", method=method, seed=3, steps=spec.steps,
+                      out_dir=None, progress=False)
+    engine = batched.fit_batched(spec, [3])
+    assert_same_parameters(reference.model.policy.state_dict(), engine.learner.policy_state_dict(0))
+    curve = engine.curves.frame(0)
+    assert list(curve.columns) == list(reference.curve.columns) and len(curve) == len(reference.curve) == 6
+    np.testing.assert_allclose(curve.to_numpy(), reference.curve.to_numpy(), rtol=1e-6, atol=1e-9)
+
+
+def test_a_seed_trained_in_a_batch_equals_the_seed_trained_alone():
+    spec = tiny_spec()
+    together = batched.fit_batched(spec, [0, 1, 2, 3])
+    alone = batched.fit_batched(spec, [2])
+    assert_same_parameters(alone.learner.policy_state_dict(0), together.learner.policy_state_dict(2))
+    np.testing.assert_allclose(together.curves.frame(2).to_numpy(), alone.curves.frame(0).to_numpy(),
+                               rtol=1e-6, atol=1e-9)
+    # and the seeds of a batch are different agents
+    first, third = together.learner.policy_state_dict(0), together.learner.policy_state_dict(2)
+    assert not torch.allclose(first["actor.mu.0.weight"], third["actor.mu.0.weight"])
+
+
+# --- run directories and batched evaluation -------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def batch_runs(tmp_path_factory):
+    spec = tiny_spec(steps=400)
+    return spec, batched.train_batched(spec, [0, 5], tmp_path_factory.mktemp("batch"), progress=False)
+
+
+def test_each_seed_is_a_normal_run_directory(batch_runs):
+    spec, paths = batch_runs
+    assert [p.name for p in paths] == ["grid-sec-ddpg-ddpg-seed0", "grid-sec-ddpg-ddpg-seed5"]
+    agent = evaluation.load_agent(paths[1])
+    assert agent.record["seed"] == 5 and agent.record["engine"] == "batched"
+    assert agent.model.num_timesteps == 400
+    # the saved optimiser resumes with its moments (Adam's step count = the updates done)
+    state = agent.model.actor.optimizer.state_dict()["state"]
+    assert float(state[0]["step"]) == agent.model._n_updates == 300
+    result = evaluation.evaluate_agent(paths[1], "steady-state")
+    assert np.isfinite(result.mean_reward)
+
+
+def test_nothing_is_written_for_refused_input(tmp_path, batch_runs):
+    spec, paths = batch_runs
+    with pytest.raises(InputError, match="already holds a training run"):
+        batched.train_batched(spec, [5, 6], paths[0].parent, progress=False)
+    assert not (paths[0].parent / "grid-sec-ddpg-ddpg-seed6").exists()
+    with pytest.raises(InputError, match="grid only"):
+        batched.train_batched(schema.RunSpec("drive", "sec-ddpg", "ddpg", 100), [0], tmp_path)
+    with pytest.raises(InputError, match="ddpg only"):
+        batched.train_batched(schema.RunSpec("grid", "sec-ddpg", "td3", 100), [0], tmp_path)
+    with pytest.raises(InputError, match="distinct"):
+        batched.train_batched(tiny_spec(), [1, 1], tmp_path)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_batched_evaluation_equals_sequential_on_the_hpo_objective_set(batch_runs):
+    spec, paths = batch_runs
+    agent = evaluation.load_agent(paths[0])
+    test_case = get_test_case("grid", "hpo")
+    sequential = evaluation.evaluate_model(agent.model, agent.record, test_case)
+    together = batched.evaluate_batched(agent.model, agent.record, test_case)
+    assert together.mean_reward == pytest.approx(sequential.mean_reward, abs=1e-9, rel=0)
+    assert together.mean_reward_noise_free == pytest.approx(sequential.mean_reward_noise_free, abs=1e-9, rel=0)
