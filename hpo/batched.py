@@ -59,15 +59,29 @@ BATCHED_ALGOS = ("ddpg",)
 
 # --- stacked networks ----------------------------------------------------------------------------
 
+class _ContiguousGrad(torch.autograd.Function):
+    """Identity whose backward hands on a contiguous gradient (the values unchanged)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        return grad.contiguous()
+
+
 def stacked_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     """nn.Linear for each seed: x (K, B, in), weight (K, out, in), bias (K, out) -> (K, B, out).
 
     A layer with one output is computed as W x^T: that is the product order torch's nn.Linear
     takes for one output on the CPU, so seed k's numbers do not depend on K and equal SB3's
-    (measured bit for bit; the other order rounds differently).
+    (measured bit for bit; the other order rounds differently). Its input gradient comes back
+    transposed, and the strided elementwise backward kernels below it cost ~15 % of an update
+    (2 x 64 critic): hence _ContiguousGrad.
     """
     if weight.shape[1] == 1:
-        return torch.baddbmm(bias[:, :, None], weight, x.transpose(1, 2)).transpose(1, 2)
+        return torch.baddbmm(bias[:, :, None], weight, _ContiguousGrad.apply(x).transpose(1, 2)).transpose(1, 2)
     return torch.baddbmm(bias[:, None, :], x, weight.transpose(1, 2))
 
 
