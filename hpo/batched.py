@@ -171,18 +171,18 @@ class BatchedOUNoise:
 
 
 class BatchedReplayBuffer:
-    """One replay buffer per seed, as tensors with a seed axis: (K, capacity, ...).
+    """One replay buffer per seed, as one tensor with a seed axis: (K, capacity, fields).
 
-    `done` holds SB3's dones * (1 - timeouts), i.e. terminated: a truncation is not terminal.
+    The fields of a transition are columns side by side (obs, action, next_obs, done, reward),
+    so storing a step is one write and a minibatch is one gather. `done` holds SB3's
+    dones * (1 - timeouts), i.e. terminated: a truncation is not terminal.
     """
 
     def __init__(self, num_seeds: int, capacity: int, obs_dim: int, action_dim: int, device: str):
-        def zeros(*shape):
-            return torch.zeros((num_seeds, capacity) + shape, dtype=torch.float32, device=device)
-
+        widths = (obs_dim, action_dim, obs_dim, 1, 1)
+        self.columns = np.cumsum((0,) + widths)
         self.capacity = capacity
-        self.obs, self.next_obs = zeros(obs_dim), zeros(obs_dim)
-        self.actions, self.rewards, self.dones = zeros(action_dim), zeros(1), zeros(1)
+        self.data = torch.zeros((num_seeds, capacity, int(self.columns[-1])), dtype=torch.float32, device=device)
         self.pos, self.full = 0, False
         self._seed_rows = torch.arange(num_seeds, device=device)[:, None]
 
@@ -191,26 +191,24 @@ class BatchedReplayBuffer:
 
     def add(self, obs, next_obs, actions, rewards, dones) -> None:
         """One transition per seed (numpy arrays with a leading seed axis)."""
-        for field, value in ((self.obs, obs), (self.next_obs, next_obs), (self.actions, actions),
-                             (self.rewards, rewards[:, None]), (self.dones, dones[:, None])):
-            field[:, self.pos] = torch.as_tensor(np.asarray(value, dtype=np.float32), device=field.device)
+        row = np.concatenate([obs, actions, next_obs, dones[:, None], rewards[:, None]], axis=1, dtype=np.float32)
+        self.data[:, self.pos] = torch.as_tensor(row, device=self.data.device)
         self.pos += 1
         if self.pos == self.capacity:
             self.full, self.pos = True, 0
 
     def sample_indices(self, rngs: list[np.random.RandomState], batch_size: int) -> np.ndarray:
-        """SB3's ReplayBuffer.sample draws, per seed: the rows, then the env column of its one env."""
-        rows = []
-        for rng in rngs:
-            rows.append(rng.randint(0, len(self), size=batch_size))
-            rng.randint(0, high=1, size=batch_size)  # the env index (n_envs = 1), drawn as SB3 does
-        return np.stack(rows)
+        """The rows SB3's ReplayBuffer.sample draws, per seed from its own stream.
 
-    def get(self, indices: np.ndarray):
-        idx = torch.as_tensor(indices, device=self.obs.device)
-        rows = self._seed_rows
-        return self.obs[rows, idx], self.actions[rows, idx], self.next_obs[rows, idx], \
-            self.dones[rows, idx], self.rewards[rows, idx]
+        SB3 then draws the env column, randint(0, 1): a range of one value takes nothing from
+        numpy's stream, so it is left out here.
+        """
+        return np.stack([rng.randint(0, len(self), size=batch_size) for rng in rngs])
+
+    def get(self, indices: np.ndarray) -> tuple[torch.Tensor, ...]:
+        """(obs, actions, next_obs, dones, rewards), each (K, batch, width), of the rows `indices`."""
+        batch = self.data[self._seed_rows, torch.as_tensor(indices, device=self.data.device)]
+        return tuple(batch[..., a:b] for a, b in zip(self.columns[:-1], self.columns[1:]))
 
 
 # --- the learner ------------------------------------------------------------------------------------
