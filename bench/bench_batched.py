@@ -5,15 +5,17 @@ the paper's configuration (actor 2 x 25, batch 261, train_freq 2 with one gradie
 step), for the critic 2 x 64 and the paper's 4 x 295: SB3 (one agent) and the engine with K
 agents (K x its env steps). Each rate is the CPU time of `--steps` more steps after a warm-up
 past learning_starts (the difference of two runs for the engine), so model building and the
-random warm-up are left out. For 4 x 295 also the engine's FLOP/s in its gradient steps against
+random warm-up are left out; SB3 and the engine take turns for `--rounds` rounds and each rate
+is the median over them (a shared machine's slow spells then hit all alike). For 4 x 295 also the engine's FLOP/s in its gradient steps against
 the FLOP/s of a large matrix multiply on this core (the matmul peak it could reach).
 
-    python -m bench.bench_batched [--ks 1 8 32] [--steps 400] [--big-steps 60]
+    python -m bench.bench_batched [--ks 1 8 32] [--steps 400] [--big-steps 60] [--rounds 2]
 """
 from __future__ import annotations
 
 import argparse
 import platform
+import statistics
 import time
 
 import torch
@@ -54,7 +56,7 @@ def engine_rate(critic: tuple[int, int], k: int, steps: int) -> float:
 def matmul_share(k: int, reps: int = 5) -> tuple[float, float]:
     """(GFLOP/s of the engine's gradient step with the paper's networks, GFLOP/s of a 1024^3 sgemm)."""
     spec = run_spec(CRITICS["4x295"], 10_000)
-    learner = batched.BatchedDDPG([batched.build_sb3_model(spec, s, "cpu").policy for s in range(k)], spec.config)
+    learner = batched.BatchedTD3([batched.build_sb3_model(spec, s, "cpu") for s in range(k)], spec.config)
     batch = spec.config["batch_size"]
     obs, next_obs = torch.randn(k, batch, 33), torch.randn(k, batch, 33)
     actions = torch.rand(k, batch, 6) * 2 - 1
@@ -75,22 +77,38 @@ def matmul_share(k: int, reps: int = 5) -> tuple[float, float]:
     return step_flops_per_s / 1e9, peak / 1e9
 
 
+def cpu_name() -> str:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m bench.bench_batched", description=__doc__.splitlines()[0])
     parser.add_argument("--ks", type=int, nargs="+", default=[1, 8, 32], help="batch sizes K of the engine")
     parser.add_argument("--steps", type=int, default=400, help="timed env steps per agent, critic 2x64")
     parser.add_argument("--big-steps", type=int, default=60, help="timed env steps per agent, critic 4x295")
+    parser.add_argument("--rounds", type=int, default=2, help="turns of SB3 and the engine; rates are medians")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    print(f"SEC-DDPG training, paper config, 1 torch thread, {platform.processor() or platform.machine()}, "
+    print(f"SEC-DDPG training, paper config, 1 torch thread, {cpu_name()}, "
           f"torch {torch.__version__}; env steps per CPU second (K agents: K x steps)")
     print(f"  {'critic':<7} {'SB3':>8} " + " ".join(f"{f'K={k}':>16}" for k in args.ks))
     for name, critic in CRITICS.items():
         steps = args.steps if name == "2x64" else args.big_steps
-        reference = sb3_rate(critic, steps)
+        rates: dict[object, list[float]] = {"sb3": [], **{k: [] for k in args.ks}}
+        for _ in range(args.rounds):
+            rates["sb3"].append(sb3_rate(critic, steps))
+            for k in args.ks:
+                rates[k].append(engine_rate(critic, k, steps))
+        reference = statistics.median(rates["sb3"])
         cells = []
         for k in args.ks:
-            rate = engine_rate(critic, k, steps)
+            rate = statistics.median(rates[k])
             cells.append(f"{rate:8.0f} ({rate / reference:4.1f}x)")
         print(f"  {name:<7} {reference:8.0f} " + " ".join(f"{c:>16}" for c in cells), flush=True)
     step_gflops, peak_gflops = matmul_share(max(args.ks))

@@ -1,4 +1,4 @@
-"""Batched multi-seed DDPG: K seeded agents of one configuration trained as one computation.
+"""Batched multi-seed DDPG (and TD3): K seeded agents of one configuration trained as one computation.
 
 This is stable-baselines3's DDPG as `hpo.agents.build_model` builds it, detail for detail (SB3
 2.x: OffPolicyAlgorithm.learn / collect_rollouts / _sample_action / _store_transition,
@@ -27,7 +27,7 @@ summed over seeds; the gradient of the sum with respect to seed k's parameters i
 
 Each seed ends as a normal run directory (hpo.training.RunDirectory: config.json, curve.csv,
 model.zip, status.json) holding a normal SB3 model, so `sec-hpo evaluate --agent DIR` works.
-The grid benchmark only (its plant is batched: envs.vector); DDPG only; no checkpoints.
+The grid benchmark only (its plant is batched: envs.vector); DDPG and TD3; no checkpoints.
 """
 from __future__ import annotations
 
@@ -54,7 +54,7 @@ from hpo import agents, schema
 from hpo.training import CURVE_COLUMNS, RunDirectory, TrainingDiverged
 
 BATCHED_BENCHMARKS = ("grid",)
-BATCHED_ALGOS = ("ddpg",)
+BATCHED_ALGOS = ("ddpg", "td3")
 
 
 # --- stacked networks ----------------------------------------------------------------------------
@@ -213,22 +213,43 @@ class BatchedReplayBuffer:
 
 # --- the learner ------------------------------------------------------------------------------------
 
-class BatchedDDPG:
-    """Stacked actor, critic and targets of K seeds and the DDPG update (TD3.train, DDPG settings)."""
+class BatchedTD3:
+    """Stacked actor, critics and targets of K seeds and SB3's TD3.train update.
 
-    def __init__(self, policies: Sequence[nn.Module], config: dict[str, Any], device: str = "cpu"):
+    SB3's DDPG is TD3 with one critic, policy_delay 1 and the target-policy noise clipped to
+    [-0, 0]; the settings are read from the seeds' SB3 models, so one class serves both. TD3's
+    target noise comes from `noise_generators`, one torch.Generator per seed holding the state
+    SB3's global torch generator had when its model was built (SB3 draws nothing else from it).
+    """
+
+    def __init__(self, models: Sequence[OffPolicyAlgorithm], config: dict[str, Any], device: str = "cpu",
+                 noise_generators: Sequence[torch.Generator] | None = None):
+        first = models[0]
         self.device = device
         self.gamma, self.tau = config["gamma"], config["tau"]
+        self.policy_delay = first.policy_delay
+        self.target_noise, self.target_noise_clip = first.target_policy_noise, first.target_noise_clip
+        if self.target_noise_clip > 0 and noise_generators is None:
+            raise ValueError("TD3's target-policy noise needs one torch.Generator per seed")
+        self.noise_generators = noise_generators
+        policies = [model.policy for model in models]
         actor_slope, critic_slope = config["actor_slope"], config["critic_slope"]
         self.actor = StackedMLP.from_policies(policies, "actor.mu", actor_slope, True, device)
         self.actor_target = StackedMLP.from_policies(policies, "actor_target.mu", actor_slope, True, device)
-        self.critic = StackedMLP.from_policies(policies, "critic.qf0", critic_slope, False, device)
-        self.critic_target = StackedMLP.from_policies(policies, "critic_target.qf0", critic_slope, False, device)
+        n_critics = first.policy.critic.n_critics
+        self.critics = [StackedMLP.from_policies(policies, f"critic.qf{j}", critic_slope, False, device)
+                        for j in range(n_critics)]
+        self.critic_targets = [StackedMLP.from_policies(policies, f"critic_target.qf{j}", critic_slope, False, device)
+                               for j in range(n_critics)]
         optimizer_class = agents.OPTIMIZERS[config["optimizer"]]
         # the lr is set from the schedule before every update, as SB3 does
         self.actor_optimizer = optimizer_class(self.actor.parameters(), lr=config["learning_rate"])
-        self.critic_optimizer = optimizer_class(self.critic.parameters(), lr=config["learning_rate"])
+        self.critic_optimizer = optimizer_class(self.critic_parameters(), lr=config["learning_rate"])
         self.n_updates = 0
+
+    def critic_parameters(self) -> list[torch.Tensor]:
+        """In SB3's order: qf0's, then qf1's (ContinuousCritic.parameters())."""
+        return [p for critic in self.critics for p in critic.parameters()]
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Deterministic actions (K, m) for observations (K, obs_dim), float32."""
@@ -241,31 +262,44 @@ class BatchedDDPG:
             for group in optimizer.param_groups:
                 group["lr"] = lr
 
-    def update(self, obs, actions, next_obs, dones, rewards) -> tuple[torch.Tensor, torch.Tensor]:
-        """One gradient step of every seed on its minibatch (K, B, ...); per-seed losses (K,)."""
+    def _target_actions(self, next_obs: torch.Tensor) -> torch.Tensor:
+        next_actions = self.actor_target(next_obs)
+        if self.target_noise_clip > 0:   # DDPG's noise, clipped to [-0, 0], is zero: not drawn
+            shape = next_actions.shape[1:]
+            noise = torch.stack([torch.empty(shape).normal_(0, self.target_noise, generator=g)
+                                 for g in self.noise_generators]).to(self.device)
+            next_actions = next_actions + noise.clamp(-self.target_noise_clip, self.target_noise_clip)
+        return next_actions.clamp(-1, 1)
+
+    def update(self, obs, actions, next_obs, dones, rewards) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """One gradient step of every seed on its minibatch (K, B, ...); per-seed losses (K,)
+        of the critics and (on the delayed steps, else None) of the actor."""
         self.n_updates += 1
         with torch.no_grad():
-            next_actions = self.actor_target(next_obs).clamp(-1, 1)
-            next_q = self.critic_target(torch.cat([next_obs, next_actions], dim=-1))
+            next_input = torch.cat([next_obs, self._target_actions(next_obs)], dim=-1)
+            next_q = torch.cat([target(next_input) for target in self.critic_targets], dim=-1)
+            next_q = next_q.min(dim=-1, keepdim=True).values
             target_q = rewards + (1 - dones) * self.gamma * next_q
-        current_q = self.critic(torch.cat([obs, actions], dim=-1))
-        critic_losses = ((current_q - target_q) ** 2).mean(dim=(1, 2))
+        current_input = torch.cat([obs, actions], dim=-1)
+        critic_losses = sum(((critic(current_input) - target_q) ** 2).mean(dim=(1, 2)) for critic in self.critics)
         self.critic_optimizer.zero_grad()
         critic_losses.sum().backward()
         self.critic_optimizer.step()
+        if self.n_updates % self.policy_delay:
+            return critic_losses.detach(), None
 
         # the critic's weights are constants of the actor's loss: only its input carries a gradient
-        actor_losses = -self.critic(torch.cat([obs, self.actor(obs)], dim=-1), detach=True).mean(dim=(1, 2))
+        actor_losses = -self.critics[0](torch.cat([obs, self.actor(obs)], dim=-1), detach=True).mean(dim=(1, 2))
         self.actor_optimizer.zero_grad()
         actor_losses.sum().backward()
         self.actor_optimizer.step()
-        polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+        polyak_update(self.critic_parameters(), [p for t in self.critic_targets for p in t.parameters()], self.tau)
         polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
         return critic_losses.detach(), actor_losses.detach()
 
     def policy_state_dict(self, k: int) -> dict[str, torch.Tensor]:
         state = {}
-        for net in (self.actor, self.actor_target, self.critic, self.critic_target):
+        for net in (self.actor, self.actor_target, *self.critics, *self.critic_targets):
             state.update(net.state_dict(k))
         return state
 
@@ -344,7 +378,7 @@ class BatchedTraining:
 
     spec: schema.RunSpec
     seeds: list[int]
-    learner: BatchedDDPG
+    learner: BatchedTD3
     curves: BatchedCurves
     num_timesteps: int = 0
     episodes: int = 0
@@ -384,11 +418,14 @@ def fit_batched(spec: schema.RunSpec, seeds: list[int], device: str = "cpu", pro
     """The training loop (SB3's learn with train_freq (f, "step") and gradient_steps = -1)."""
     seeds = check_batch(spec, seeds)
     config, total = spec.config, spec.steps
-    # SB3's initial weights of each seed; one policy also serves its action (un)scaling
-    policies = [build_sb3_model(spec, seed, "cpu").policy for seed in seeds]
-    template = policies[0]
-    learner = BatchedDDPG(policies, config, device)
-    del policies
+    # SB3's initial weights of each seed, and its torch stream from there (TD3's target noise)
+    models, generators = [], []
+    for seed in seeds:
+        models.append(build_sb3_model(spec, seed, "cpu"))
+        generators.append(torch.Generator().set_state(torch.get_rng_state()))
+    learner = BatchedTD3(models, config, device, generators)
+    template = models[0].policy   # serves SB3's action (un)scaling
+    del models
 
     venv = make_vector_training_env(spec, len(seeds))
     action_dim = venv.single_action_space.shape[0]
@@ -445,8 +482,9 @@ def fit_batched(spec: schema.RunSpec, seeds: list[int], device: str = "cpu", pro
             learner.set_learning_rate(float(schedule(progress_remaining)))
             for _ in range(train_freq):
                 batch = buffer.get(buffer.sample_indices(rngs, config["batch_size"]))
-                critic_losses, actor_losses = learner.update(*batch)
-            _check_finite(torch.cat([critic_losses, actor_losses]).cpu().numpy().reshape(2, -1).max(0),
+                losses = learner.update(*batch)
+            # once per update call, as hpo.training.LossGuard: a non-finite loss stays non-finite
+            _check_finite(torch.stack([loss for loss in losses if loss is not None], dim=1).cpu().numpy(),
                           "loss", seeds, t)
     if bar is not None:
         bar.close()
@@ -466,10 +504,9 @@ def to_sb3_model(training: BatchedTraining, k: int, device: str = "cpu") -> OffP
     spec, learner = training.spec, training.learner
     model = build_sb3_model(spec, training.seeds[k], device)
     model.policy.load_state_dict(learner.policy_state_dict(k))
-    for stacked, net, optimizer in ((learner.actor, model.actor, learner.actor_optimizer),
-                                    (learner.critic, model.critic, learner.critic_optimizer)):
-        net.optimizer.load_state_dict(optimizer_state(optimizer, stacked.parameters(), k,
-                                                      net.optimizer.state_dict()))
+    for params, net, optimizer in ((learner.actor.parameters(), model.actor, learner.actor_optimizer),
+                                   (learner.critic_parameters(), model.critic, learner.critic_optimizer)):
+        net.optimizer.load_state_dict(optimizer_state(optimizer, params, k, net.optimizer.state_dict()))
     model.num_timesteps = training.num_timesteps
     model._n_updates = learner.n_updates
     model._episode_num = training.episodes

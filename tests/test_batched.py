@@ -87,7 +87,7 @@ def test_engine_updates_match_sb3_ddpg():
     """K = 1, the same initial weights, replay contents and minibatch indices: 100 updates."""
     spec = tiny_spec(steps=10_000)
     model = batched.build_sb3_model(spec, seed=4, device="cpu")
-    learner = batched.BatchedDDPG([model.policy], spec.config)   # copies the initial weights
+    learner = batched.BatchedTD3([model], spec.config)   # copies the initial weights
 
     rng = np.random.default_rng(1)
     n, obs_dim, action_dim = 500, model.observation_space.shape[0], model.action_space.shape[0]
@@ -113,12 +113,13 @@ def test_engine_updates_match_sb3_ddpg():
     assert model._n_updates == learner.n_updates == 100
 
 
-@pytest.mark.parametrize("method", ["sec-ddpg", "ddpg"])
-def test_engine_training_reproduces_sb3_training(method):
-    """The whole loop with K = 1 (warm-up, OU noise, truncation, lr and SEC schedules): 600
-    steps, 500 gradient steps, against hpo.training.train with the same seed."""
-    spec = tiny_spec(method)
-    reference = train(dict(spec.config), benchmark="grid", method=method, seed=3, steps=spec.steps,
+@pytest.mark.parametrize("method, algo", [("sec-ddpg", "ddpg"), ("ddpg", "ddpg"), ("sec-ddpg", "td3")])
+def test_engine_training_reproduces_sb3_training(method, algo):
+    """The whole loop with K = 1 (warm-up, OU noise, truncation, lr and SEC schedules, TD3's
+    twin critics, delay and target noise): 600 steps, 500 gradient steps, against
+    hpo.training.train with the same seed."""
+    spec = schema.RunSpec("grid", method, algo, 600, dict(TINY))
+    reference = train(dict(spec.config), benchmark="grid", method=method, algo=algo, seed=3, steps=spec.steps,
                       out_dir=None, progress=False)
     engine = batched.fit_batched(spec, [3])
     assert_same_parameters(reference.model.policy.state_dict(), engine.learner.policy_state_dict(0))
@@ -167,8 +168,8 @@ def test_nothing_is_written_for_refused_input(tmp_path, batch_runs):
     assert not (paths[0].parent / "grid-sec-ddpg-ddpg-seed6").exists()
     with pytest.raises(InputError, match="grid only"):
         batched.train_batched(schema.RunSpec("drive", "sec-ddpg", "ddpg", 100), [0], tmp_path)
-    with pytest.raises(InputError, match="ddpg only"):
-        batched.train_batched(schema.RunSpec("grid", "sec-ddpg", "td3", 100), [0], tmp_path)
+    with pytest.raises(InputError, match="ddpg, td3 only"):
+        batched.train_batched(schema.RunSpec("grid", "sec-ddpg", "sac", 100), [0], tmp_path)
     with pytest.raises(InputError, match="distinct"):
         batched.train_batched(tiny_spec(), [1, 1], tmp_path)
     assert list(tmp_path.iterdir()) == []
