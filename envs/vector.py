@@ -51,7 +51,8 @@ class VectorGridEnv:
 
     Each env keeps what is its own: `GridEnv.reset` draws its initial state and its load and
     noise streams (so a batch reset with seed s is exactly a single env's reset with seed s),
-    and its load source gives its R_load each step. The physics, the frames, the measurement
+    and its load source gives its R_load each step. (This class reads GridEnv's private
+    noise stream and step angle: it is GridEnv's batched twin and moves with it.) The physics, the frames, the measurement
     and the reward are computed for all K at once, as in `GridEnv.step` and `GridEnv._measure`.
     """
 

@@ -136,13 +136,16 @@ def optimizer_state(optimizer: torch.optim.Optimizer, params: list[torch.Tensor]
                     template: dict[str, Any]) -> dict[str, Any]:
     """Seed k's slice of a stacked optimizer's state, in the layout of `template` (its SB3
     optimizer's state_dict), so that a saved model resumes with its own moments."""
-    state = {}
-    for index, param in enumerate(params):
-        state[index] = {key: value[k].detach().cpu().clone() if value.shape[:1] == param.shape[:1] and value.ndim else
-                        value.detach().cpu().clone() if torch.is_tensor(value) else value
-                        for key, value in optimizer.state.get(param, {}).items()}
+    def seed_slice(value: Any) -> Any:
+        # moments carry the seed axis first, like their parameter; the step count is shared
+        if not torch.is_tensor(value):
+            return value
+        return (value[k] if value.ndim else value).detach().cpu().clone()
+
+    state = {index: {key: seed_slice(value) for key, value in optimizer.state[param].items()}
+             for index, param in enumerate(params) if param in optimizer.state}
     groups = [{**group, "lr": optimizer.param_groups[0]["lr"]} for group in template["param_groups"]]
-    return {"state": {i: s for i, s in state.items() if s}, "param_groups": groups}
+    return {"state": state, "param_groups": groups}
 
 
 # --- per-seed random streams, noise and replay ------------------------------------------------------
@@ -328,6 +331,14 @@ def check_batch(spec: schema.RunSpec, seeds: Sequence[int]) -> list[int]:
     return [int(s) for s in seeds]
 
 
+def check_device(device: str) -> str:
+    if device not in ("cpu", "cuda"):
+        raise InputError(f"device = {device!r} is not allowed; choose one of cpu, cuda")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise InputError("device = 'cuda': torch sees no CUDA device here; use cpu")
+    return device
+
+
 def make_vector_training_env(spec: schema.RunSpec, num_seeds: int):
     """The batched agents.make_training_env: K grid envs, SEC (sec-ddpg), features."""
     config = spec.config
@@ -392,6 +403,7 @@ def train_batched(spec: schema.RunSpec, seeds: list[int], out_root: str | Path |
     Raises TrainingDiverged naming the seeds on a non-finite action, reward or loss.
     """
     seeds = check_batch(spec, seeds)
+    check_device(device)
     runs = []
     if out_root is not None:
         runs = [RunDirectory(Path(out_root) / run_name(spec, seed)) for seed in seeds]

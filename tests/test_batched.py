@@ -172,6 +172,8 @@ def test_nothing_is_written_for_refused_input(tmp_path, batch_runs):
         batched.train_batched(schema.RunSpec("grid", "sec-ddpg", "sac", 100), [0], tmp_path)
     with pytest.raises(InputError, match="distinct"):
         batched.train_batched(tiny_spec(), [1, 1], tmp_path)
+    with pytest.raises(InputError, match="device"):
+        batched.train_batched(tiny_spec(), [1], tmp_path, device="tpu")
     assert list(tmp_path.iterdir()) == []
 
 
