@@ -4,7 +4,7 @@ The single-env classes are the specification; each class here is the batched for
 them, line for line, and tests/test_batched.py checks that K single envs fed the same actions
 give the same numbers:
 
-    VectorGridEnv            envs.grid.GridEnv (step and measurement; reset IS GridEnv.reset)
+    VectorGridEnv            envs.grid.env.GridEnv (step and measurement; reset IS GridEnv.reset)
     VectorSecWrapper         envs.wrappers.SecWrapper
     VectorTrackingFeatures   envs.wrappers.TrackingFeatures
 
@@ -24,13 +24,15 @@ import gymnasium as gym
 import numpy as np
 
 from envs.errors import InputError
-from envs.frames import clip_unit, park_matrices
-from envs.grid import GridEnv, GridPlant, voltage_tracking_reward
+from envs.grid.env import GridEnv, voltage_tracking_reward
+from envs.grid.frames import park_matrices
+from envs.grid.plant import GridPlant
+from envs.plant import clip_unit
 from envs.wrappers import SecConfig, penalty_scale
 
 
 def check_actions(actions: np.ndarray, space: gym.spaces.Box, num_envs: int, who: str) -> np.ndarray:
-    """The batched envs.wrappers.check_action: shape (K,) + space.shape, finite."""
+    """The batched envs.plant.check_action: shape (K,) + space.shape, finite."""
     actions = np.asarray(actions, dtype=float)
     shape = (num_envs,) + space.shape
     if actions.shape != shape:
@@ -73,6 +75,7 @@ class VectorGridEnv:
         self.num_envs = len(envs)
         self.params, self.episode_steps = first.params, first.episode_steps
         self.reward_gamma, self.noise = first.reward_gamma, first.noise
+        self.ts_s, self.has_measurement_noise = first.ts_s, first.has_measurement_noise
         self.single_observation_space = first.observation_space
         self.single_action_space = first.action_space
         self.v_ref_dq0 = first.v_ref_dq0
@@ -117,7 +120,7 @@ class VectorGridEnv:
         if self.steps >= self.episode_steps:
             raise InputError("VectorGridEnv.step after the episodes ended; reset first")
         actions = check_actions(actions, self.single_action_space, self.num_envs, "VectorGridEnv")
-        m_abc = clip_unit(_rotate(self._inverse_park, clip_unit(actions)))
+        m_abc = clip_unit(_rotate(self._inverse_park, actions))
         applied, self.pending_m_abc = self.pending_m_abc, m_abc
         r_load = np.array([env.load.next_ohm() for env in self.envs])
         self.plant.step(applied, r_load[:, None])  # one balanced load per env, on all 3 phases
@@ -143,6 +146,7 @@ class VectorGridEnv:
         info = {
             "i_dq0": i_dq0, "v_dq0": v_dq0, "v_measured_dq0": v_dq0_measured, "v_ref_dq0": v_ref,
             "reward_task": rewards[:, 0], "reward_noise_free": rewards[:, 1],
+            "tracking_error": self.v_ref_dq0 - v_dq0,
         }
         return obs, info
 
@@ -253,7 +257,7 @@ class VectorTrackingFeatures:
 
 
 def wrap_for_agent(venv: VectorGridEnv, *, past_measurements: int, sec: SecConfig | None):
-    """The batched envs.factory.wrap_for_agent: SEC (if `sec` is given) under the features."""
+    """The batched envs.agent_env.wrap_for_agent: SEC (if `sec` is given) under the features."""
     if sec is not None:
         venv = VectorSecWrapper(venv, sec)
     return VectorTrackingFeatures(venv, past_measurements=past_measurements)

@@ -25,20 +25,20 @@ RMSprop and SGD are elementwise with a step count common to all seeds (every see
 the same steps), so one optimiser over stacked tensors is K independent optimisers. Losses are
 summed over seeds; the gradient of the sum with respect to seed k's parameters is seed k's own.
 
-Each seed ends as a normal run directory (hpo.training.RunDirectory: config.json, curve.csv,
-model.zip, status.json) holding a normal SB3 model, so `sec-hpo evaluate --agent DIR` works.
+Each seed ends as a normal run directory (hpo.runs.RunDirectory: config.json, curve.csv,
+model.zip, status.json with engine "batched" and the batch's seeds) holding a normal SB3 model,
+so `sec-hpo evaluate --agent DIR` works.
 The grid benchmark only (its plant is batched: envs.vector); DDPG and TD3; no checkpoints.
 """
 from __future__ import annotations
 
+import contextlib
 import copy
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
-import gymnasium as gym
 import numpy as np
 import pandas as pd
 import torch
@@ -48,10 +48,12 @@ from torch import nn
 
 from envs import vector
 from envs.errors import InputError
-from envs.factory import make_plant_env
-from envs.testcases import TestCase, TestResult
+from envs.registry import get_benchmark
+from envs.testcases import TestCase, TestResult, control_metrics
+from envs.wrappers import SecConfig, penalty_scale
 from hpo import agents, schema
-from hpo.training import CURVE_COLUMNS, RunDirectory, TrainingDiverged
+from hpo.runs import RunDirectory, RunRecord, run_id
+from hpo.training import CURVE_COLUMNS, TrainingDiverged, check_device
 
 BATCHED_BENCHMARKS = ("grid",)
 BATCHED_ALGOS = ("ddpg", "td3")
@@ -309,40 +311,26 @@ class BatchedTD3:
 
 # --- training ---------------------------------------------------------------------------------------
 
-def run_name(spec: schema.RunSpec, seed: int) -> str:
-    """A seed's run directory under out_root (the run-name rule of issue 8, hpo.runs.run_id)."""
-    return f"{spec.benchmark}-{spec.method}-{spec.algo}-seed{seed}"
-
-
 def check_batch(spec: schema.RunSpec, seeds: Sequence[int]) -> list[int]:
+    """The seeds of a batch of `spec` (distinct, each a valid seed); InputError for what the
+    engine does not train."""
     if spec.benchmark not in BATCHED_BENCHMARKS:
         raise InputError(f"the batched engine trains benchmark {', '.join(BATCHED_BENCHMARKS)} only, got "
                          f"{spec.benchmark!r} (its plant steps one env at a time; use the sb3 engine)")
     if spec.algo not in BATCHED_ALGOS:
         raise InputError(f"the batched engine trains algo {', '.join(BATCHED_ALGOS)} only, got {spec.algo!r}")
-    seeds = list(seeds)
+    seeds = [schema.check_seed(seed) for seed in seeds]
     if not seeds:
         raise InputError("seeds: give at least one seed")
-    for seed in seeds:
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise InputError(f"seed = {seed!r} must be an integer >= 0")
     if len(set(seeds)) != len(seeds):
         raise InputError(f"seeds must be distinct, got {seeds}")
-    return [int(s) for s in seeds]
-
-
-def check_device(device: str) -> str:
-    if device not in ("cpu", "cuda"):
-        raise InputError(f"device = {device!r} is not allowed; choose one of cpu, cuda")
-    if device == "cuda" and not torch.cuda.is_available():
-        raise InputError("device = 'cuda': torch sees no CUDA device here; use cpu")
-    return device
+    return seeds
 
 
 def make_vector_training_env(spec: schema.RunSpec, num_seeds: int):
     """The batched agents.make_training_env: K grid envs, SEC (sec-ddpg), features."""
-    config = spec.config
-    plants = [make_plant_env(spec.benchmark, episode_steps=config["episode_steps"], reward_gamma=config["gamma"])
+    config, benchmark = spec.config, get_benchmark(spec.benchmark)
+    plants = [benchmark.make_plant_env(episode_steps=config["episode_steps"], reward_gamma=config["gamma"])
               for _ in range(num_seeds)]
     return vector.wrap_for_agent(vector.VectorGridEnv(plants), past_measurements=config["past_measurements"],
                                  sec=agents.sec_config(config, spec.method, spec.steps))
@@ -354,14 +342,37 @@ def build_sb3_model(spec: schema.RunSpec, seed: int, device: str) -> OffPolicyAl
 
 
 class BatchedCurves:
-    """hpo.training.LearningCurve for K seeds: one row per finished episode and seed."""
+    """hpo.training.LearningCurve for K seeds in lockstep: per seed the same rows, columns and
+    numbers (the wall time aside), the episode still running at the end as a `partial` row.
+
+    The loss columns are what SB3's logger holds at the row: the means over the last update call
+    (TD3: the actor's only if that call had a delayed step), and nothing (NaN) after the logger
+    dumps, which SB3's learn does after every LOG_INTERVAL-th episode, until the next call.
+    """
 
     _SUMMED = ("reward", "reward_task", "reward_noise_free", "penalty_p", "penalty_i")
+    LOG_INTERVAL = 4   # OffPolicyAlgorithm.learn's default log_interval, which train() keeps
 
-    def __init__(self, num_seeds: int):
-        self.rows: list[list[dict[str, float]]] = [[] for _ in range(num_seeds)]
-        self._sums = {key: np.zeros(num_seeds) for key in self._SUMMED}
+    def __init__(self, num_seeds: int, sec: SecConfig | None, learning_rate: Callable[[], float],
+                 wall_s: Callable[[], float]):
+        self.rows: list[list[dict[str, Any]]] = [[] for _ in range(num_seeds)]
+        self.sec, self.learning_rate, self.wall_s = sec, learning_rate, wall_s
+        self._clear_sums()
+        self._clear_losses()
+        self.step_count = 0
+
+    def _clear_sums(self) -> None:
+        self._sums = {key: np.zeros(len(self.rows)) for key in self._SUMMED}
         self._length = 0
+
+    def _clear_losses(self) -> None:
+        self.losses = {"actor_loss": np.full(len(self.rows), np.nan), "critic_loss": np.full(len(self.rows), np.nan)}
+
+    def log_losses(self, critic: list[torch.Tensor], actor: list[torch.Tensor]) -> None:
+        """One update call's per-step losses (each (K,)), as TD3.train records their means."""
+        self.losses["critic_loss"] = torch.stack(critic).double().mean(dim=0).cpu().numpy()
+        if actor:
+            self.losses["actor_loss"] = torch.stack(actor).double().mean(dim=0).cpu().numpy()
 
     def step(self, rewards: np.ndarray, info: dict, done: bool, step: int) -> None:
         zeros = np.zeros(len(self.rows))
@@ -371,16 +382,29 @@ class BatchedCurves:
         self._sums["penalty_p"] += info.get("penalty_p", zeros)
         self._sums["penalty_i"] += info.get("penalty_i", zeros)
         self._length += 1
+        self.step_count = step
         if done:
-            for k, rows in enumerate(self.rows):
-                row = {"episode": len(rows) + 1, "step": step, "length": self._length}
-                row.update({key: float(sums[k]) / self._length for key, sums in self._sums.items()})
-                rows.append(row)
-            self._sums = {key: np.zeros(len(self.rows)) for key in self._SUMMED}
-            self._length = 0
+            for k, row in enumerate(self._rows(partial=False)):
+                self.rows[k].append(row)
+            self._clear_sums()
+            if len(self.rows[0]) % self.LOG_INTERVAL == 0:
+                self._clear_losses()
+
+    def _rows(self, partial: bool) -> list[dict[str, Any]]:
+        common = {"step": self.step_count, "length": self._length, "partial": partial}
+        for name in ("p", "i"):
+            common[f"kappa_{name}"] = 0.0 if self.sec is None else penalty_scale(
+                getattr(self.sec, f"penalty_{name}"), getattr(self.sec, f"penalty_{name}_decay_start"),
+                self.sec.total_steps, self.step_count)
+        common["learning_rate"], common["wall_s"] = self.learning_rate(), round(self.wall_s(), 3)
+        return [{"episode": len(self.rows[k]) + 1, **common,
+                 **{key: float(sums[k]) / self._length for key, sums in self._sums.items()},
+                 **{key: float(losses[k]) for key, losses in self.losses.items()}}
+                for k in range(len(self.rows))]
 
     def frame(self, k: int) -> pd.DataFrame:
-        return pd.DataFrame(self.rows[k], columns=list(CURVE_COLUMNS))
+        rows = self.rows[k] + [self._rows(partial=True)[k]] if self._length else self.rows[k]
+        return pd.DataFrame(rows, columns=list(CURVE_COLUMNS))
 
 
 @dataclass
@@ -393,43 +417,52 @@ class BatchedTraining:
     curves: BatchedCurves
     num_timesteps: int = 0
     episodes: int = 0
+    wall_s: float = 0.0
 
 
-def train_batched(spec: schema.RunSpec, seeds: list[int], out_root: str | Path | None, device: str = "cpu",
+def train_batched(spec: schema.RunSpec, seeds: Sequence[int], out_root: str | Path | None, *, device: str = "cpu",
                   progress: bool = True, torch_threads: int = 1) -> list[Path]:
-    """Train one agent per seed of `spec` as one batch; one run directory per seed under out_root.
+    """Train one agent per seed of `spec` as one batch; one run directory per seed under out_root,
+    named by hpo.runs.run_id (none with out_root None).
 
-    Returns the run directories (empty with out_root None; `fit_batched` gives the learner).
-    Raises TrainingDiverged naming the seeds on a non-finite action, reward or loss.
+    Everything is checked before the first write. Returns the run directories. Raises
+    TrainingDiverged naming the seeds on a non-finite action, reward or loss.
     """
     seeds = check_batch(spec, seeds)
-    check_device(device)
-    runs = []
-    if out_root is not None:
-        runs = [RunDirectory(Path(out_root) / run_name(spec, seed)) for seed in seeds]
-        for run in runs:
-            if run.exists():
-                raise InputError(f"{run.path} already holds a training run; choose another --out")
+    device = check_device(device)
+    if torch_threads < 1:
+        raise InputError(f"torch_threads = {torch_threads} must be >= 1")
+    runs = [] if out_root is None else [RunDirectory(Path(out_root) / run_id(spec, seed)) for seed in seeds]
+    for run in runs:
+        run.check_writable()
+        if run.exists():
+            raise InputError(f"{run.path} already holds a training run; choose another --out")
     torch.set_num_threads(torch_threads)
-    for run, seed in zip(runs, seeds):
-        record = {"benchmark": spec.benchmark, "method": spec.method, "algo": spec.algo, "seed": seed,
-                  "steps": spec.steps, "config": spec.config}
-        run.create(record, torch_threads=torch_threads, device=device, engine="batched", batch_seeds=seeds)
-    start = time.perf_counter()
-    training = fit_batched(spec, seeds, device=device, progress=progress)
-    wall_s = time.perf_counter() - start
-    for k, (run, seed) in enumerate(zip(runs, seeds)):
-        status = {"steps_done": training.num_timesteps, "finished": True, "episodes": training.episodes,
-                  "wall_s": round(wall_s, 3), "steps_per_s": round(training.num_timesteps / max(wall_s, 1e-9), 2),
-                  "engine": "batched", "batch_size": len(seeds)}
-        run.finish(to_sb3_model(training, k, device), training.curves.frame(k), status)
+    with contextlib.ExitStack() as locks:
+        for run in runs:
+            locks.enter_context(run.lock())
+        for run, seed in zip(runs, seeds):
+            if run.exists():   # started by another process since the check above
+                raise InputError(f"{run.path} already holds a training run; choose another --out")
+        for run, seed in zip(runs, seeds):
+            run.create(RunRecord.new(spec, seed=seed, torch_threads=torch_threads, device=device))
+        training = fit_batched(spec, seeds, device=device, progress=progress)
+        for k, run in enumerate(runs):
+            # RunRecord says what ran; how it was computed goes beside the progress
+            status = {"steps_done": training.num_timesteps, "finished": True, "episodes": training.episodes,
+                      "wall_s": round(training.wall_s, 3),
+                      "steps_per_s": round(training.num_timesteps / max(training.wall_s, 1e-9), 2),
+                      "engine": "batched", "batch_seeds": seeds}
+            run.finish(to_sb3_model(training, k, device), training.curves.frame(k), status)
     return [run.path for run in runs]
 
 
-def fit_batched(spec: schema.RunSpec, seeds: list[int], device: str = "cpu", progress: bool = False) -> BatchedTraining:
+def fit_batched(spec: schema.RunSpec, seeds: Sequence[int], device: str = "cpu",
+                progress: bool = False) -> BatchedTraining:
     """The training loop (SB3's learn with train_freq (f, "step") and gradient_steps = -1)."""
     seeds = check_batch(spec, seeds)
     config, total = spec.config, spec.steps
+    start_time = time.perf_counter()
     # SB3's initial weights of each seed, and its torch stream from there (TD3's target noise)
     models, generators = [], []
     for seed in seeds:
@@ -446,11 +479,14 @@ def fit_batched(spec: schema.RunSpec, seeds: list[int], device: str = "cpu", pro
         space.seed(seed)
     rngs = [np.random.RandomState(seed) for seed in seeds]
     noise = BatchedOUNoise(rngs, action_dim, config["noise_stiffness"], config["noise_diffusion"],
-                           venv.unwrapped.params.ts_s)
+                           venv.unwrapped.ts_s)
     buffer = BatchedReplayBuffer(len(seeds), schema.buffer_samples(config["buffer_size"], total),
                                  venv.single_observation_space.shape[0], action_dim, device)
     schedule = agents.learning_rate_schedule(config)
-    training = BatchedTraining(spec, seeds, learner, BatchedCurves(len(seeds)))
+    curves = BatchedCurves(len(seeds), agents.sec_config(config, spec.method, total),
+                           lambda: learner.actor_optimizer.param_groups[0]["lr"],
+                           lambda: time.perf_counter() - start_time)
+    training = BatchedTraining(spec, seeds, learner, curves)
 
     bar = None
     if progress:
@@ -458,7 +494,7 @@ def fit_batched(spec: schema.RunSpec, seeds: list[int], device: str = "cpu", pro
 
         from tqdm import tqdm
         bar = tqdm(total=total, desc=f"{spec.benchmark} {spec.method} seeds {seeds[0]}..{seeds[-1]} (batched)",
-                   unit="step", dynamic_ncols=True, file=sys.stderr)
+                   unit="step", dynamic_ncols=True, file=sys.stderr, disable=None)
     obs, _ = venv.reset(seed=seeds)
     train_freq, learning_starts = config["train_freq"], config["learning_starts"]
     t = 0
@@ -479,7 +515,7 @@ def fit_batched(spec: schema.RunSpec, seeds: list[int], device: str = "cpu", pro
             t += 1
             rewards32 = rewards.astype(np.float32)  # DummyVecEnv's reward buffer is float32
             done = bool(truncated[0] or terminated[0])  # lockstep: all episodes end together
-            training.curves.step(rewards32, info, done, t)
+            curves.step(rewards32, info, done, t)
             # _store_transition: next_obs is the terminal observation; done = terminated only
             buffer.add(obs, new_obs, scaled, rewards32, terminated & ~truncated)
             obs = new_obs
@@ -492,15 +528,20 @@ def fit_batched(spec: schema.RunSpec, seeds: list[int], device: str = "cpu", pro
                 bar.update(1)
         if t > learning_starts:
             learner.set_learning_rate(float(schedule(progress_remaining)))
+            critic_losses, actor_losses = [], []
             for _ in range(train_freq):
                 batch = buffer.get(buffer.sample_indices(rngs, config["batch_size"]))
-                losses = learner.update(*batch)
+                critic_loss, actor_loss = learner.update(*batch)
+                critic_losses.append(critic_loss)
+                if actor_loss is not None:
+                    actor_losses.append(actor_loss)
+            curves.log_losses(critic_losses, actor_losses)
             # once per update call, as hpo.training.LossGuard: a non-finite loss stays non-finite
-            _check_finite(torch.stack([loss for loss in losses if loss is not None], dim=1).cpu().numpy(),
-                          "loss", seeds, t)
+            _check_finite(torch.stack(critic_losses + actor_losses, dim=1).cpu().numpy(), "loss", seeds, t)
     if bar is not None:
         bar.close()
     training.num_timesteps = t
+    training.wall_s = time.perf_counter() - start_time
     return training
 
 
@@ -528,38 +569,43 @@ def to_sb3_model(training: BatchedTraining, k: int, device: str = "cpu") -> OffP
 
 # --- batched evaluation -----------------------------------------------------------------------------
 
-def evaluate_batched(model: OffPolicyAlgorithm, run_config: dict[str, Any], test_case: TestCase) -> TestResult:
+def evaluate_batched(model: OffPolicyAlgorithm, record_or_spec: RunRecord | schema.RunSpec,
+                     test_case: TestCase) -> TestResult:
     """hpo.evaluation.evaluate_model with the test case's episodes run as one batch (DDPG/TD3).
 
     The episodes' plant envs come from the test case itself (make_env, one per episode seed) and
     are stepped by VectorGridEnv under the agent's batched stack (SEC without penalties, the
-    trained xi); the metrics are those TestCase.run computes.
+    trained xi); the metrics are those TestCase.run computes. The episodes of a test case have
+    one length (VectorGridEnv's lockstep).
     """
+    spec = record_or_spec.spec if isinstance(record_or_spec, RunRecord) else record_or_spec
     if test_case.benchmark not in BATCHED_BENCHMARKS:
         raise InputError(f"batched evaluation runs benchmark {', '.join(BATCHED_BENCHMARKS)} only, "
                          f"got {test_case.benchmark!r}")
-    config = run_config["config"]
-    seeds = list(test_case.episode_seeds)
-    venv = vector.wrap_for_agent(vector.VectorGridEnv([test_case.make_env() for _ in seeds]),
-                                 past_measurements=config["past_measurements"],
-                                 sec=agents.sec_config(config, run_config["method"], total_steps=0))
+    seeds = [int(seed) for seed in test_case.episode_seeds]
+    plants = vector.VectorGridEnv([test_case.make_env() for _ in seeds])
+    venv = vector.wrap_for_agent(plants, past_measurements=spec.config["past_measurements"],
+                                 sec=agents.sec_config(spec.config, spec.method, total_steps=0))
     obs, _ = venv.reset(seed=seeds)
-    policy = model.policy
-    rewards, noise_free = [], []
+    rewards, noise_free, errors = [], [], []
     done = False
     while not done:
-        action = policy_actions(policy, obs)
-        obs, _, terminated, truncated, info = venv.step(action)
+        obs, _, terminated, truncated, info = venv.step(policy_actions(model.policy, obs))
         done = bool(terminated[0] or truncated[0])
         rewards.append(info["reward_task"])
         noise_free.append(info["reward_noise_free"])
-    rewards, noise_free = np.array(rewards).T, np.array(noise_free).T
-    first = rewards[0]
+        errors.append(info["tracking_error"])
+    # (steps, episodes) -> (episodes, steps); errors (episodes, steps, axes)
+    rewards, noise_free, errors = np.array(rewards).T, np.array(noise_free).T, np.stack(errors, axis=1)
+    rms_error, offset = control_metrics(list(errors), test_case.metric, test_case.tracked_axes)
     return TestResult(
         test_case=test_case.name,
         mean_reward=float(np.mean([test_case.metric(r) for r in rewards])),
         mean_reward_noise_free=float(np.mean([test_case.metric(r) for r in noise_free])),
-        window_rewards={name: float(first[a:b].mean()) for name, (a, b) in test_case.windows.items()},
+        rms_error=rms_error,
+        offset=offset,
+        window_rewards={name: float(rewards[0][a:b].mean()) for name, (a, b) in test_case.windows.items()},
+        measurement_noise=bool(plants.has_measurement_noise),
     )
 
 

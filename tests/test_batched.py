@@ -14,22 +14,36 @@ import pytest
 import torch
 from stable_baselines3.common.logger import configure
 
-from envs.errors import InputError
-from envs.factory import wrap_for_agent
-from envs.grid import GridEnv
-from envs.testcases import get_test_case
-from envs.wrappers import SecConfig
 from envs import vector
+from envs.agent_env import wrap_for_agent
+from envs.errors import InputError
+from envs.grid.env import GridEnv
+from envs.registry import get_test_case
+from envs.wrappers import SecConfig
 from hpo import batched, evaluation, schema
-from hpo.training import train
+from hpo.runs import RunDirectory
+from hpo.training import CURVE_COLUMNS, train
 
 FLOAT32 = dict(atol=1e-6, rtol=1e-5)
+# the curve's columns that the seed fixes (not the wall time); the losses are float32 network
+# outputs, means of terms ~100x larger than the result: FLOAT32 on them
+LOSS_COLUMNS = ["actor_loss", "critic_loss"]
+SEEDED_COLUMNS = [column for column in CURVE_COLUMNS if column not in ("wall_s", *LOSS_COLUMNS)]
 TINY = {"actor_layers": 1, "actor_neurons": 16, "critic_layers": 2, "critic_neurons": 16,
         "batch_size": 32, "episode_steps": 100, "learning_starts": 100, "train_freq": 2}
 
 
 def tiny_spec(method="sec-ddpg", steps=600, **config):
     return schema.RunSpec("grid", method, "ddpg", steps, {**TINY, **config})
+
+
+def assert_same_curve(actual, expected):
+    assert list(actual.columns) == list(expected.columns) and len(actual) == len(expected)
+    np.testing.assert_allclose(actual[SEEDED_COLUMNS].to_numpy(float), expected[SEEDED_COLUMNS].to_numpy(float),
+                               rtol=1e-6, atol=1e-9)
+    # NaN before the first update and after each of SB3's log dumps, at the same rows
+    np.testing.assert_allclose(actual[LOSS_COLUMNS].to_numpy(float), expected[LOSS_COLUMNS].to_numpy(float),
+                               **FLOAT32)
 
 
 def assert_same_parameters(expected: dict, actual: dict):
@@ -64,7 +78,7 @@ def test_vector_env_equals_k_single_envs_fed_the_same_actions(sec):
             # the batched ZOH coefficients come from numpy, the single env's from cmath: ~1e-15 apart
             np.testing.assert_allclose(obs, np.stack([r[0] for r in results]), rtol=1e-6, atol=1e-7)
             np.testing.assert_allclose(rewards, [r[1] for r in results], rtol=1e-12, atol=1e-14)
-            for key in ("reward_task", "reward_noise_free", "v_dq0", "i_dq0", "m_abc"):
+            for key in ("reward_task", "reward_noise_free", "v_dq0", "i_dq0", "m_abc", "tracking_error"):
                 np.testing.assert_allclose(info[key], np.stack([r[4][key] for r in results]), rtol=1e-12,
                                            atol=1e-12, err_msg=key)
             assert list(truncated) == [r[3] for r in results] and not terminated.any()
@@ -119,13 +133,12 @@ def test_engine_training_reproduces_sb3_training(method, algo):
     twin critics, delay and target noise): 600 steps, 500 gradient steps, against
     hpo.training.train with the same seed."""
     spec = schema.RunSpec("grid", method, algo, 600, dict(TINY))
-    reference = train(dict(spec.config), benchmark="grid", method=method, algo=algo, seed=3, steps=spec.steps,
-                      out_dir=None, progress=False)
+    reference = train(spec, seed=3, progress=False)
     engine = batched.fit_batched(spec, [3])
     assert_same_parameters(reference.model.policy.state_dict(), engine.learner.policy_state_dict(0))
     curve = engine.curves.frame(0)
-    assert list(curve.columns) == list(reference.curve.columns) and len(curve) == len(reference.curve) == 6
-    np.testing.assert_allclose(curve.to_numpy(), reference.curve.to_numpy(), rtol=1e-6, atol=1e-9)
+    assert len(curve) == 6 and curve["critic_loss"].notna().any()
+    assert_same_curve(curve, reference.curve)
 
 
 def test_a_seed_trained_in_a_batch_equals_the_seed_trained_alone():
@@ -133,8 +146,7 @@ def test_a_seed_trained_in_a_batch_equals_the_seed_trained_alone():
     together = batched.fit_batched(spec, [0, 1, 2, 3])
     alone = batched.fit_batched(spec, [2])
     assert_same_parameters(alone.learner.policy_state_dict(0), together.learner.policy_state_dict(2))
-    np.testing.assert_allclose(together.curves.frame(2).to_numpy(), alone.curves.frame(0).to_numpy(),
-                               rtol=1e-6, atol=1e-9)
+    assert_same_curve(together.curves.frame(2), alone.curves.frame(0))
     # and the seeds of a batch are different agents
     first, third = together.learner.policy_state_dict(0), together.learner.policy_state_dict(2)
     assert not torch.allclose(first["actor.mu.0.weight"], third["actor.mu.0.weight"])
@@ -152,11 +164,14 @@ def test_each_seed_is_a_normal_run_directory(batch_runs):
     spec, paths = batch_runs
     assert [p.name for p in paths] == ["grid-sec-ddpg-ddpg-seed0", "grid-sec-ddpg-ddpg-seed5"]
     agent = evaluation.load_agent(paths[1])
-    assert agent.record["seed"] == 5 and agent.record["engine"] == "batched"
-    assert agent.model.num_timesteps == 400
-    # the saved optimiser resumes with its moments (Adam's step count = the updates done)
+    assert agent.record.seed == 5 and agent.record.spec == spec
+    status = RunDirectory(paths[1]).status()
+    assert status["engine"] == "batched" and status["batch_seeds"] == [0, 5]
+    assert status["steps_done"] == spec.steps and status["finished"]
+    # the saved optimiser has its moments: Adam's step count is the updates done, one per env
+    # step after learning_starts
     state = agent.model.actor.optimizer.state_dict()["state"]
-    assert float(state[0]["step"]) == agent.model._n_updates == 300
+    assert float(state[0]["step"]) == spec.steps - spec.config["learning_starts"]
     result = evaluation.evaluate_agent(paths[1], "steady-state")
     assert np.isfinite(result.mean_reward)
 
@@ -185,3 +200,7 @@ def test_batched_evaluation_equals_sequential_on_the_hpo_objective_set(batch_run
     together = batched.evaluate_batched(agent.model, agent.record, test_case)
     assert together.mean_reward == pytest.approx(sequential.mean_reward, abs=1e-9, rel=0)
     assert together.mean_reward_noise_free == pytest.approx(sequential.mean_reward_noise_free, abs=1e-9, rel=0)
+    assert together.rms_error == pytest.approx(sequential.rms_error, abs=1e-9, rel=0)
+    assert together.offset.keys() == sequential.offset.keys()
+    for axis, offset in sequential.offset.items():
+        assert together.offset[axis] == pytest.approx(offset, abs=1e-9, rel=0), axis
