@@ -1,4 +1,5 @@
-"""`sec-hpo train`: train one seeded agent from the paper's configuration or a run file."""
+"""`sec-hpo train`: train one seeded agent from the paper's configuration or a run file, or with
+`--engine batched` several seeds of it as one batch (hpo.batched)."""
 from __future__ import annotations
 
 import argparse
@@ -25,6 +26,13 @@ def register(subparsers) -> None:
     parser.add_argument("--algo", choices=ALGOS, help="SB3 algorithm (default: the file's, else ddpg)")
     parser.add_argument("--seed", type=int, help="seed of everything random, in [0, 2**32 - 1] "
                                                  "(default: the file's, else 0)")
+    parser.add_argument("--engine", choices=ENGINES, default="sb3",
+                        help="sb3: one agent with stable-baselines3 (default); batched: the seeds of --seeds "
+                             "as one batched computation, the same algorithm (grid benchmark, ddpg/td3, "
+                             "no checkpoints)")
+    parser.add_argument("--seeds", metavar="SEEDS",
+                        help="with --engine batched: the seeds of the batch, e.g. 0-7 or 0,3,5-7; --out is "
+                             "then the folder of their run directories (default: runs)")
     parser.add_argument("--steps", type=int, help=f"training budget N in env steps (default: the file's, "
                                                   f"else the paper's {PAPER_STEPS:g})")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
@@ -46,6 +54,12 @@ def register(subparsers) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar (there is none unless "
                                                                    "stderr is a terminal)")
     parser.set_defaults(func=run)
+
+
+ENGINES = ("sb3", "batched")
+# what the batched engine does not do (hpo.batched: one uninterrupted batch, no callbacks)
+SB3_ONLY_OPTIONS = {"resume": "--resume", "checkpoint_every": "--checkpoint-every", "eval_every": "--eval-every",
+                    "eval_testcase": "--eval-testcase", "tensorboard": "--tensorboard"}
 
 
 def parse_overrides(pairs: list[str]) -> dict[str, str]:
@@ -98,6 +112,10 @@ def run(args: argparse.Namespace) -> int:
                                    steps=args.steps).items() if v is not None}
     config = parse_overrides(args.set)
     out = Path(args.out) if args.out else None
+    if args.engine == "batched":
+        return run_batched(args, flags, config, out)
+    if args.seeds is not None:
+        raise InputError("--seeds goes with --engine batched (one sb3 run trains one --seed)")
     record = None
     if args.resume and out is not None and (out / "config.json").is_file() and args.config is None:
         record = read_run_record(out)
@@ -124,4 +142,30 @@ def run(args: argparse.Namespace) -> int:
     episode = f"unfinished episode ({last['length']} steps)" if last["partial"] else "episode"
     print(f"trained {spec.benchmark} {spec.method} ({spec.algo}) seed {seed} for {spec.steps} steps "
           f"-> {out}; last {episode}'s task reward {last['reward_task']:.5f}")
+    return 0
+
+
+def run_batched(args: argparse.Namespace, flags: dict, config: dict, out) -> int:
+    """`train --engine batched`: the seeds as one batch, one run directory per seed under `out`."""
+    from pathlib import Path
+
+    from hpo.batched import train_batched
+    from hpo.runs import RunDirectory
+    from hpo.sweeps import parse_seeds
+
+    for name, option in SB3_ONLY_OPTIONS.items():
+        if getattr(args, name) not in (None, False):
+            raise InputError(f"{option} is not available with --engine batched; use --engine sb3")
+    if args.seed is not None and args.seeds is not None:
+        raise InputError("--seed and --seeds: give one (--seeds for a batch)")
+    spec, seed = new_run(args, flags, config)
+    seeds = parse_seeds(args.seeds) if args.seeds is not None else [seed]
+    threads = args.threads if args.threads is not None else 1
+    out = out or Path("runs")
+    paths = train_batched(spec, seeds, out, device=args.device or "cpu", progress=not args.no_progress,
+                          torch_threads=threads)
+    rewards = ", ".join(f"{RunDirectory(path).read_curve().iloc[-1]['reward_task']:.5f}" for path in paths)
+    print(f"trained {spec.benchmark} {spec.method} ({spec.algo}) seeds {args.seeds or seed} as one batch for "
+          f"{spec.steps} steps -> {len(paths)} run directories in {out}; last episode's task reward per seed: "
+          f"{rewards}")
     return 0

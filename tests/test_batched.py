@@ -21,7 +21,8 @@ from envs.grid.env import GridEnv
 from envs.registry import get_test_case
 from envs.wrappers import SecConfig
 from hpo import batched, evaluation, schema
-from hpo.runs import RunDirectory
+from hpo.cli import main
+from hpo.runs import RunDirectory, read_run_record, run_id
 from hpo.training import CURVE_COLUMNS, train
 
 FLOAT32 = dict(atol=1e-6, rtol=1e-5)
@@ -204,3 +205,39 @@ def test_batched_evaluation_equals_sequential_on_the_hpo_objective_set(batch_run
     assert together.offset.keys() == sequential.offset.keys()
     for axis, offset in sequential.offset.items():
         assert together.offset[axis] == pytest.approx(offset, abs=1e-9, rel=0), axis
+
+
+# --- sec-hpo train --engine batched -------------------------------------------------------------------
+
+def tiny_cli_args(steps=200):
+    return ["--steps", str(steps), "--no-progress", *(f"--set={k}={v}" for k, v in TINY.items())]
+
+
+def test_cli_trains_the_seeds_as_one_batch_into_one_run_directory_each(tmp_path, capsys):
+    assert main(["train", "--engine", "batched", "--seeds", "4-5", "--out", str(tmp_path), *tiny_cli_args()]) == 0
+    assert "seeds 4-5 as one batch" in capsys.readouterr().out
+    spec = tiny_spec(steps=200)
+    for seed in (4, 5):
+        run = RunDirectory(tmp_path / run_id(spec, seed))
+        record = read_run_record(run.path)
+        assert (record.seed, record.spec) == (seed, spec)
+        assert run.status()["batch_seeds"] == [4, 5] and run.finished()
+    # the seeds are the engine's: the CLI's seed-5 agent is fit_batched's seed 5
+    agent = evaluation.load_agent(tmp_path / run_id(spec, 5))
+    assert_same_parameters(batched.fit_batched(spec, [5]).learner.policy_state_dict(0), agent.model.policy.state_dict())
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--engine", "batched", "--resume"], "--resume is not available with --engine batched"),
+    (["--engine", "batched", "--eval-every", "100", "--eval-testcase", "steady-state"], "--eval-every is not"),
+    (["--engine", "batched", "--seeds", "3-1"], "--seeds 3-1: the range is empty"),
+    (["--engine", "batched", "--seed", "1", "--seeds", "1-2"], "--seed and --seeds"),
+    (["--engine", "batched", "--benchmark", "drive"], "trains benchmark grid only"),
+    (["--engine", "batched", "--device", "quantum"], "device = 'quantum' is not allowed"),
+    (["--seeds", "0-3"], "--seeds goes with --engine batched"),
+])
+def test_cli_batched_bad_input_gives_one_line_and_exit_2(args, message, tmp_path, capsys):
+    assert main(["train", "--out", str(tmp_path / "r"), "--no-progress", *args]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "r").exists()
