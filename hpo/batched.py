@@ -433,17 +433,20 @@ def train_batched(spec: schema.RunSpec, seeds: Sequence[int], out_root: str | Pa
     if torch_threads < 1:
         raise InputError(f"torch_threads = {torch_threads} must be >= 1")
     runs = [] if out_root is None else [RunDirectory(Path(out_root) / run_id(spec, seed)) for seed in seeds]
+
+    def refuse_existing() -> None:
+        for run in runs:
+            if run.exists():
+                raise InputError(f"{run.path} already holds a training run; choose another --out")
+
     for run in runs:
         run.check_writable()
-        if run.exists():
-            raise InputError(f"{run.path} already holds a training run; choose another --out")
+    refuse_existing()     # before the locks: they create the directories
     torch.set_num_threads(torch_threads)
     with contextlib.ExitStack() as locks:
         for run in runs:
             locks.enter_context(run.lock())
-        for run, seed in zip(runs, seeds):
-            if run.exists():   # started by another process since the check above
-                raise InputError(f"{run.path} already holds a training run; choose another --out")
+        refuse_existing()     # one started by another process since
         for run, seed in zip(runs, seeds):
             run.create(RunRecord.new(spec, seed=seed, torch_threads=torch_threads, device=device))
         training = fit_batched(spec, seeds, device=device, progress=progress)
