@@ -1,0 +1,67 @@
+"""The reproducibility card of a report (Markdown): what was searched, what it cost, which seeds,
+what won, and with which code — the checklist of Eimer et al. (ICML 2023) for HPO in RL.
+
+Input, a plain dict (every key optional; an absent one is written as "not recorded"):
+  search_space: {parameter: description, e.g. "log-uniform [1e-5, 1e-2]"}
+  budget:       {stage: {"env_steps": int, "cpu_hours": float, "trials": {state: count}}}
+                (a stage is e.g. "study grid_sec" or "sweep"; pruned and failed trials included)
+  tuning_seeds, test_seeds: lists of ints
+  incumbents:   {method: {parameter: value}}
+  versions:     {package: version}
+  git_revision: str
+"""
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import pandas as pd
+
+NOT_RECORDED = "not recorded"
+
+
+def study_budget(trials: pd.DataFrame) -> dict[str, Any]:
+    """A budget entry from one row per trial (columns state, env_steps, cpu_s): every trial counts,
+    pruned and failed ones too, since they cost the same compute."""
+    return {"env_steps": int(trials["env_steps"].sum()), "cpu_hours": float(trials["cpu_s"].sum()) / 3600.0,
+            "trials": {str(state): int(n) for state, n in trials["state"].value_counts().sort_index().items()}}
+
+
+def _seeds(seeds) -> str:
+    return NOT_RECORDED if seeds is None else f"{len(seeds)}: {', '.join(str(s) for s in seeds)}"
+
+
+def reproducibility_card(card: Mapping[str, Any], title: str = "Reproducibility card") -> str:
+    lines = [f"# {title}", ""]
+    lines += ["## Search space", ""]
+    space = card.get("search_space")
+    lines += [f"- `{name}`: {text}" for name, text in space.items()] if space else [f"- {NOT_RECORDED}"]
+    lines += ["", "## Budget (pruned and failed trials included)", ""]
+    budget = card.get("budget")
+    if budget:
+        lines += ["| stage | env steps | CPU hours | trials |", "|---|---|---|---|"]
+        for stage, entry in budget.items():
+            trials = ", ".join(f"{state} {n}" for state, n in entry.get("trials", {}).items()) or NOT_RECORDED
+            lines.append(f"| {stage} | {entry.get('env_steps', NOT_RECORDED)} | "
+                         f"{_hours(entry.get('cpu_hours'))} | {trials} |")
+        steps = [e["env_steps"] for e in budget.values() if "env_steps" in e]
+        hours = [e["cpu_hours"] for e in budget.values() if "cpu_hours" in e]
+        lines.append(f"| total | {sum(steps) if len(steps) == len(budget) else NOT_RECORDED} | "
+                     f"{_hours(sum(hours)) if len(hours) == len(budget) else NOT_RECORDED} | |")
+    else:
+        lines.append(f"- {NOT_RECORDED}")
+    lines += ["", "## Seeds", "", f"- tuning seeds: {_seeds(card.get('tuning_seeds'))}",
+              f"- test seeds: {_seeds(card.get('test_seeds'))}", "", "## Incumbents", ""]
+    incumbents = card.get("incumbents")
+    if incumbents:
+        for method, config in incumbents.items():
+            lines.append(f"- {method}: " + ", ".join(f"`{k}` = {v}" for k, v in config.items()))
+    else:
+        lines.append(f"- {NOT_RECORDED}")
+    lines += ["", "## Software", "", f"- git revision: `{card.get('git_revision', NOT_RECORDED)}`"]
+    versions = card.get("versions")
+    lines += [f"- {name} {version}" for name, version in versions.items()] if versions else [f"- packages: {NOT_RECORDED}"]
+    return "\n".join(lines) + "\n"
+
+
+def _hours(value) -> str:
+    return NOT_RECORDED if value is None else f"{value:.3g}"
