@@ -79,8 +79,8 @@ def mean_and_band(aligned: np.ndarray, band: Band = "std", seed: int = 0,
 def learning_curve_figure(curves_by_method: Mapping[str, Sequence[pd.DataFrame]], *, band: Band = "std",
                           points: int = 200, y: str = "reward_task", title: str = "",
                           seed: int = 0) -> CaptionedFigure:
-    """Mean +- band of `y` per method over env steps, with n in the legend; lower panel: runs per
-    grid point. `seed` seeds the bootstrap band."""
+    """Mean +- band of `y` per method over env steps, with n (runs with a finished episode) in the
+    legend; lower panel: runs per grid point. `seed` seeds the bootstrap band."""
     for method, runs in curves_by_method.items():
         for curve in runs:
             absent = {"step", y} - set(curve.columns)
@@ -95,7 +95,7 @@ def learning_curve_figure(curves_by_method: Mapping[str, Sequence[pd.DataFrame]]
         aligned = align_on_grid(runs, grid, y)
         mean, low, high, covering = mean_and_band(aligned, band, seed)
         finished = [c for c in runs if len(c)]
-        top.plot(grid, mean, color=colours[method], label=f"{method} (n = {len(runs)})")
+        top.plot(grid, mean, color=colours[method], label=f"{method} (n = {len(finished)})")
         top.fill_between(grid, low, high, color=colours[method], alpha=0.25, linewidth=0, label=f"_{method} band")
         bottom.step(grid, covering, where="mid", color=colours[method], label=method)
         notes.append(_coverage_note(method, runs, finished))

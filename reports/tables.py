@@ -64,9 +64,10 @@ def formatted(table: pd.DataFrame, floatfmt: str = ".5g", absent: str = "n/a (no
 
 
 def _values(results: pd.DataFrame, method: str, test_case: str, metric: str) -> pd.Series:
-    """The metric per seed (index: seed) of `method` on `test_case`, failed/missing seeds dropped."""
+    """The metric per seed (index: seed, sorted, so that bootstrap draws do not depend on the row
+    order of the stored results) of `method` on `test_case`, failed/missing seeds dropped."""
     rows = results[(results["method"] == method) & (results["test_case"] == test_case)]
-    return rows.set_index("seed")[metric].dropna()
+    return rows.set_index("seed")[metric].dropna().sort_index()
 
 
 def _check_results(results: pd.DataFrame, metric: str) -> None:
