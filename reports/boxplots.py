@@ -13,7 +13,7 @@ import numpy as np
 import pandas as pd
 
 from envs.errors import InputError
-from reports.figures import CaptionedFigure, Figure, method_colours
+from reports.figures import CaptionedFigure, Figure, Missing, method_colours
 
 
 def _whisker_span(values: np.ndarray, whisker: float) -> tuple[float, float]:
@@ -28,8 +28,6 @@ def _box_panel(axes, groups: Mapping[str, np.ndarray], reference: float | None, 
                whisker: float, seed: int) -> list[str]:
     """Boxes + jittered points per group, the reference line, the cropped range; returns caption notes."""
     filled = {label: v for label, v in groups.items() if len(v)}
-    if not filled:
-        raise InputError("box plot: no group has a value")
     colours = method_colours(groups)
     spans = [_whisker_span(v, whisker) for v in filled.values()] + ([(reference,) * 2] if reference is not None else [])
     low, high = min(s[0] for s in spans), max(s[1] for s in spans)
@@ -65,9 +63,11 @@ def _box_panel(axes, groups: Mapping[str, np.ndarray], reference: float | None, 
 
 
 def metric_boxplot(results: pd.DataFrame, *, test_case: str, metric: str = "mean_reward", pi: float | None = None,
-                   methods: Sequence[str] | None = None, whisker: float = 1.5, seed: int = 0) -> CaptionedFigure:
+                   methods: Sequence[str] | None = None, whisker: float = 1.5,
+                   seed: int = 0) -> CaptionedFigure | Missing:
     """Per-seed `metric` of each method on `test_case` (results: columns method, seed, test_case,
-    metric; NaN = failed or not evaluated), the PI's value as a dashed line. `seed` seeds the jitter."""
+    metric; NaN = failed or not evaluated), the PI's value as a dashed line. `seed` seeds the jitter.
+    Missing when no seed has a value."""
     absent = {"method", "seed", "test_case", metric} - set(results.columns)
     if absent:
         raise InputError(f"results: column(s) {', '.join(sorted(absent))} missing")
@@ -79,6 +79,8 @@ def metric_boxplot(results: pd.DataFrame, *, test_case: str, metric: str = "mean
         groups[method] = values[np.isfinite(values)]
         if len(groups[method]) < len(values):
             missing.append(f"{method}: {len(values) - len(groups[method])} seed(s) without a value (failed)")
+    if not any(len(v) for v in groups.values()):
+        return Missing(f"no seed of {', '.join(methods) or 'any method'} has a {metric} value on {test_case}")
     figure = Figure(figsize=(5, 4))
     axes = figure.subplots()
     notes = _box_panel(axes, groups, pi, "PI", whisker, seed)
@@ -98,8 +100,8 @@ def steady_state_boxplot(blocks: Mapping[str, Sequence[float]], *, whisker: floa
     (seed 7)", "PI") its mean task reward on each steady-state block (20 loads, transient skipped)."""
     groups = {label: np.asarray(values, dtype=float) for label, values in blocks.items()}
     for label, values in groups.items():
-        if not np.all(np.isfinite(values)):
-            raise InputError(f"steady-state blocks of {label}: non-finite values")
+        if not len(values) or not np.all(np.isfinite(values)):
+            raise InputError(f"steady-state blocks of {label}: need finite block values, got {values}")
     figure = Figure(figsize=(5, 4))
     axes = figure.subplots()
     notes = _box_panel(axes, groups, None, "", whisker, seed)

@@ -17,12 +17,18 @@ import pandas as pd
 from scipy import stats
 
 from envs.errors import InputError
-from reports.figures import CaptionedFigure, Figure, method_colours
+from reports.figures import CaptionedFigure, Figure, Missing, method_colours
+from reports.stats import N_RESAMPLES
 
 Band = Literal["std", "sem", "bootstrap"]
 BANDS: tuple[str, ...] = ("std", "sem", "bootstrap")
 _BAND_TEXT = {"std": "+- 1 standard deviation over runs", "sem": "+- 1 standard error of the mean",
-              "bootstrap": "bootstrap 95 % CI of the mean (percentile, 2 000 resamples)"}
+              "bootstrap": f"bootstrap 95 % CI of the mean (percentile, {N_RESAMPLES} resamples)"}
+
+
+def _check_band(band: str) -> None:
+    if band not in BANDS:
+        raise InputError(f"band = {band!r}; choose one of {', '.join(BANDS)}")
 
 
 def common_step_grid(curves_by_method: Mapping[str, Sequence[pd.DataFrame]], points: int = 200) -> np.ndarray:
@@ -48,12 +54,10 @@ def align_on_grid(curves: Sequence[pd.DataFrame], grid: np.ndarray, y: str = "re
     return aligned
 
 
-def mean_and_band(aligned: np.ndarray, band: Band = "std", seed: int = 0,
-                  n_resamples: int = 2000) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def mean_and_band(aligned: np.ndarray, band: Band = "std", seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per grid point over the runs covering it: (mean, band low, band high, runs covering).
     The band is NaN where fewer than 2 runs cover a point (no spread to show)."""
-    if band not in BANDS:
-        raise InputError(f"band = {band!r}; choose one of {', '.join(BANDS)}")
+    _check_band(band)
     covering = np.isfinite(aligned).sum(axis=0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: no run covers that point
@@ -70,7 +74,7 @@ def mean_and_band(aligned: np.ndarray, band: Band = "std", seed: int = 0,
             patterns = np.isfinite(aligned).T
             for pattern in np.unique(patterns[spread], axis=0):
                 columns = spread & (patterns == pattern).all(axis=1)
-                ci = stats.bootstrap((aligned[pattern][:, columns],), np.mean, axis=0, n_resamples=n_resamples,
+                ci = stats.bootstrap((aligned[pattern][:, columns],), np.mean, axis=0, n_resamples=N_RESAMPLES,
                                      method="percentile", rng=np.random.default_rng(seed)).confidence_interval
                 low[columns], high[columns] = ci.low, ci.high
     return mean, low, high, covering
@@ -78,14 +82,20 @@ def mean_and_band(aligned: np.ndarray, band: Band = "std", seed: int = 0,
 
 def learning_curve_figure(curves_by_method: Mapping[str, Sequence[pd.DataFrame]], *, band: Band = "std",
                           points: int = 200, y: str = "reward_task", title: str = "",
-                          seed: int = 0) -> CaptionedFigure:
+                          seed: int = 0) -> CaptionedFigure | Missing:
     """Mean +- band of `y` per method over env steps, with n (runs with a finished episode) in the
-    legend; lower panel: runs per grid point. `seed` seeds the bootstrap band."""
+    legend; lower panel: runs per grid point. `seed` seeds the bootstrap band. Missing while no
+    run has finished an episode."""
+    _check_band(band)
     for method, runs in curves_by_method.items():
         for curve in runs:
             absent = {"step", y} - set(curve.columns)
             if absent:
                 raise InputError(f"learning curve of {method}: column(s) {', '.join(sorted(absent))} missing")
+            if not np.all(np.diff(curve["step"].to_numpy()) > 0):
+                raise InputError(f"learning curve of {method}: step must increase from episode to episode")
+    if not any(len(c) for runs in curves_by_method.values() for c in runs):
+        return Missing(f"no run of {', '.join(curves_by_method)} has finished a training episode yet")
     grid = common_step_grid(curves_by_method, points)
     colours = method_colours(curves_by_method)
     figure = Figure(figsize=(7, 5))

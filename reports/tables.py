@@ -18,10 +18,18 @@ import pandas as pd
 from envs.errors import InputError
 from reports import stats
 
+NOT_MEASURED = "n/a (not measured)"
 NO_SEED = "n/a (no finished seed)"
 ONE_SEED = "n/a (fewer than 2 seeds)"
 NO_PI = "n/a (no PI result)"
 NO_PAIR = "n/a (no seed finished by both)"
+
+# SPEC section 7 (the paper's result tables): best SEC, best DDPG, PI per test case of this tool.
+# The paper's load-step / reference-change rows are left out: their windows are unknown (SPEC 5).
+PAPER_RESULTS: dict[str, dict[str, tuple[float, float, float]]] = {
+    "grid": {"validation": (-0.0322, -0.0572, -0.0332), "steady-state": (-0.0273, -0.0528, -0.0276)},
+    "drive": {"references": (-0.0745, -0.1443, -0.0371), "steady-state": (-0.0473, -0.1236, -0.0002)},
+}
 
 
 @dataclass
@@ -36,21 +44,26 @@ class TableFiles(NamedTuple):
     latex: Path
 
 
-def write_table(table: pd.DataFrame, stem: Path, floatfmt: str = ".5g",
-                absent: str = "n/a (not measured)") -> TableFiles:
+def write_table(table: pd.DataFrame, stem: Path, floatfmt: str = ".5g", absent: str = NOT_MEASURED) -> TableFiles:
     """Write `table` to `stem`.csv (numbers at full precision), `stem`.md and `stem`.tex (numbers
     as `floatfmt`); a NaN cell is written as `absent`."""
-    stem.parent.mkdir(parents=True, exist_ok=True)
-    files = TableFiles(stem.with_suffix(".csv"), stem.with_suffix(".md"), stem.with_suffix(".tex"))
-    table.astype(object).where(table.notna(), absent).to_csv(files.csv)
     shown = formatted(table, floatfmt, absent)
-    files.markdown.write_text(shown.to_markdown() + "\n")
-    files.latex.write_text(shown.style.format(escape="latex").format_index(escape="latex", axis=0)
-                           .format_index(escape="latex", axis=1).to_latex(hrules=True, sparse_index=False))
+    levels, columns = shown.index.nlevels, len(shown.columns)
+    flat = shown.rename_axis([name or "" for name in shown.index.names]).reset_index()
+    markdown = flat.to_markdown(index=False, disable_numparse=True,  # cells are formatted already
+                                colalign=["left"] * levels + ["right"] * columns) + "\n"
+    latex = (shown.style.format(escape="latex").format_index(escape="latex", axis=0)
+             .format_index(escape="latex", axis=1)
+             .to_latex(hrules=True, sparse_index=False, column_format="l" * levels + "r" * columns))
+    files = TableFiles(stem.with_suffix(".csv"), stem.with_suffix(".md"), stem.with_suffix(".tex"))
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    table.astype(object).where(table.notna(), absent).to_csv(files.csv)
+    files.markdown.write_text(markdown)
+    files.latex.write_text(latex)
     return files
 
 
-def formatted(table: pd.DataFrame, floatfmt: str = ".5g", absent: str = "n/a (not measured)") -> pd.DataFrame:
+def formatted(table: pd.DataFrame, floatfmt: str = ".5g", absent: str = NOT_MEASURED) -> pd.DataFrame:
     """The table as text cells: floats as `floatfmt`, integers as they are, NaN as `absent`."""
     def cell(value):
         if isinstance(value, (bool, np.bool_)):
@@ -166,10 +179,12 @@ def sec_vs_ddpg(results: pd.DataFrame, *, metric: str = "mean_reward", sec: str 
 
 def paper_table(results: pd.DataFrame, pi: Mapping[str, float], *, selection_case: str,
                 metric: str = "mean_reward", sec: str = "sec-ddpg", ddpg: str = "ddpg",
-                test_cases: Sequence[str] | None = None) -> CaptionedTable:
+                test_cases: Sequence[str] | None = None,
+                paper: Mapping[str, tuple[float, float, float]] | None = None) -> CaptionedTable:
     """The paper's form: rows test cases, columns best SEC, best DDPG, PI. The best agent of a
     method is its seed with the highest metric on `selection_case` (the paper picks them on the
-    validation case) and is reported on every test case."""
+    validation case) and is reported on every test case. `paper` (e.g. PAPER_RESULTS["grid"]) adds
+    the paper's three numbers beside them."""
     _check_results(results, metric)
     test_cases = list(test_cases or dict.fromkeys(results["test_case"]))
     columns, chosen = {}, []
@@ -187,6 +202,10 @@ def paper_table(results: pd.DataFrame, pi: Mapping[str, float], *, selection_cas
             column[case] = value if value is not None else f"n/a (seed {best} has no {case} result)"
         columns[label] = column
     columns["PI"] = {case: pi.get(case, NO_PI) for case in test_cases}
+    if paper is not None:
+        for j, label in enumerate(("paper SEC", "paper DDPG", "paper PI")):
+            columns[label] = {case: paper[case][j] if case in paper else "n/a (not comparable with the paper)"
+                              for case in test_cases}
     table = pd.DataFrame(columns, index=pd.Index(test_cases, name="test case")).astype(object)
     caption = (f"{metric} (mean per-step task reward, gamma = 0) of the best agent per method and the PI; best "
                f"= highest {metric} on {selection_case} ({'; '.join(chosen)}).")

@@ -4,7 +4,8 @@ tracked signal in its colour with its reference dotted in grey.
 
 Input: `{label: trace DataFrame}` as `TestCase.run(..., trace=True)` records it (columns episode,
 step and the flattened signals, e.g. v_d, v_ref_d), the tracked signals as (name, reference column,
-unit) (e.g. a benchmark's `tracked_signals`), and `{window name: (start, stop)}`: reward indices
+unit) (e.g. a benchmark's `tracked_signals`; reference None for a signal without one, such as an
+SEC integrator state), and `{window name: (start, stop)}`: reward indices
 [start, stop) of the first episode, as `TestCase.windows`; trace step k is reward index k - 1.
 """
 from __future__ import annotations
@@ -47,7 +48,7 @@ def timeseries_figure(traces: Mapping[str, pd.DataFrame], signals: Sequence, win
     if len(units) > 1:
         raise InputError(f"time series: signals of one figure share a unit; got {', '.join(sorted(units))}")
     for label, trace in traces.items():
-        needed = {"step"} | {c for name, reference, _ in signals for c in (name, reference)}
+        needed = {"step"} | {c for name, reference, _ in signals for c in (name, reference) if c is not None}
         absent = needed - set(trace.columns)
         if absent:
             raise InputError(f"trace of {label}: column(s) {', '.join(sorted(absent))} missing")
@@ -59,8 +60,9 @@ def timeseries_figure(traces: Mapping[str, pd.DataFrame], signals: Sequence, win
             if rows.empty:
                 raise InputError(f"trace of {label} has no step in window {window_name} {window}")
             for j, (name, reference, unit) in enumerate(signals):
-                axes.plot(rows["step"], rows[reference], color="grey", linestyle=":", linewidth=1,
-                          label=f"{reference} (reference)")
+                if reference is not None:
+                    axes.plot(rows["step"], rows[reference], color="grey", linestyle=":", linewidth=1,
+                              label=f"{reference} (reference)")
                 axes.plot(rows["step"], rows[name], color=_SIGNAL_COLOURS[j % len(_SIGNAL_COLOURS)],
                           linewidth=1, label=name)
             if row == 0:
@@ -70,13 +72,14 @@ def timeseries_figure(traces: Mapping[str, pd.DataFrame], signals: Sequence, win
             if row == len(traces) - 1:
                 axes.set_xlabel("step")
     lines = grid[0][0].get_lines()
-    figure.legend(handles=[line for line in lines if "reference" not in line.get_label()] + lines[:1],
-                  labels=[name for name, _, _ in signals] + ["reference"], loc="upper center",
+    references = [line for line in lines if line.get_label().endswith("(reference)")]
+    figure.legend(handles=[line for line in lines if line not in references] + references[:1],
+                  labels=[name for name, _, _ in signals] + ["reference"] * bool(references), loc="upper center",
                   ncol=len(signals) + 1, fontsize=8, bbox_to_anchor=(0.5, 1.0))
     if title:
         figure.suptitle(title, y=1.04)
     names = ", ".join(name for name, _, _ in signals)
     spans = ", ".join(f"{name} = steps {a + 1}..{b}" for name, (a, b) in windows.items())
-    caption = (f"{names} of {', '.join(traces)} on the windows {spans} of the first test episode; "
-               "references grey dotted.")
+    caption = (f"{names} of {', '.join(traces)} on the windows {spans} of the first test episode"
+               + ("; references grey dotted." if any(r is not None for _, r, _ in signals) else "."))
     return CaptionedFigure(figure, caption)

@@ -89,8 +89,10 @@ def test_learning_curves_refuse_an_unknown_band_and_a_curve_without_the_reward_c
         curves.learning_curve_figure(runs, band="iqr")
     with pytest.raises(InputError, match="reward_task"):
         curves.learning_curve_figure({"ddpg": [linear_curve(5, 0, -1).drop(columns="reward_task")]})
-    with pytest.raises(InputError, match="no run has a finished episode"):
-        curves.learning_curve_figure({"ddpg": [linear_curve(0, 0, 0)]})
+    with pytest.raises(InputError, match="step must increase"):
+        curves.learning_curve_figure({"ddpg": [linear_curve(5, 0, -1).iloc[::-1]]})
+    assert curves.learning_curve_figure({"ddpg": [linear_curve(0, 0, 0)]}) == Missing(
+        "no run of ddpg has finished a training episode yet")
 
 
 # ---- box plots
@@ -129,6 +131,12 @@ def test_box_plot_crops_to_the_whiskers_and_counts_every_point_beyond_it():
     assert len(pi_lines) == 1 and pi_lines[0].get_ydata()[0] == -0.0332
     assert [t.get_text() for t in axes.get_xticklabels()] == ["sec-ddpg", "ddpg"]
     assert axes.get_ylabel() == "mean_reward" and "PI" in legend_texts(axes)
+
+
+def test_box_plot_of_a_test_case_without_any_value_is_missing_with_the_reason():
+    results = seed_results().assign(mean_reward=np.nan)
+    assert boxplots.metric_boxplot(results, test_case="validation") == Missing(
+        "no seed of sec-ddpg, ddpg has a mean_reward value on validation")
 
 
 def test_steady_state_box_plot_has_one_box_of_block_points_per_controller():
@@ -239,3 +247,13 @@ def test_tuning_vs_test_scatter_has_every_seed_and_each_configurations_mean():
     assert "1 test seed(s) without a score (failed)" in made.caption
     assert legend_texts(axes) == ["test seeds (n = 11)", "mean over seeds (4 configurations)", "test = tuning"]
     assert axes.get_xlabel() == "tuning score (HPO trial)" and axes.get_ylabel() == "test-seed score"
+
+
+def test_time_series_of_a_signal_without_reference_such_as_an_integrator_state():
+    frame = trace(0.0).assign(integrator_d=np.linspace(0, 1, 600), integrator_q=0.2)
+    made = timeseries.timeseries_figure({"worst SEC seed": frame}, [("integrator_d", None, "1"), ("integrator_q", None, "1")],
+                                        {"steady state": (0, 300)})
+    axes = made.figure.axes[0]
+    assert [line.get_label() for line in axes.get_lines()] == ["integrator_d", "integrator_q"]
+    assert [t.get_text() for t in made.figure.legends[0].get_texts()] == ["integrator_d", "integrator_q"]
+    assert "reference" not in made.caption

@@ -149,3 +149,12 @@ def test_write_table_gives_csv_at_full_precision_and_markdown_and_booktabs_latex
     for rule in ("\\toprule", "\\midrule", "\\bottomrule"):
         assert rule in latex
     assert "share\\_\\%" in latex and "steady\\_state & -0.027445 & 0.25" in latex
+
+
+def test_paper_table_puts_the_papers_numbers_beside_ours_where_they_are_comparable():
+    made = tables.paper_table(sweep_results(), PI, selection_case="validation",
+                              test_cases=["validation", "steady-state", "hpo"], paper=tables.PAPER_RESULTS["grid"])
+    table = made.table
+    assert list(table.columns) == ["best SEC", "best DDPG", "PI", "paper SEC", "paper DDPG", "paper PI"]
+    assert tuple(table.loc["steady-state", ["paper SEC", "paper DDPG", "paper PI"]]) == (-0.0273, -0.0528, -0.0276)
+    assert table.loc["hpo", "paper PI"] == "n/a (not comparable with the paper)"
