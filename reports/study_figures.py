@@ -9,6 +9,7 @@ from __future__ import annotations
 import warnings
 from collections import Counter
 
+import matplotlib
 import matplotlib.pyplot as plt
 import numpy as np
 import optuna
@@ -40,7 +41,8 @@ def study_figures(study: optuna.Study) -> dict[str, CaptionedFigure | Missing]:
                        sorted(Counter(t.state.name.lower() for t in trials).items())) or "no trials"
     about = f"Study {study.study_name} ({counts})."
     few = Missing(f"needs at least 2 complete trials; {study.study_name} has {len(complete)}")
-    with warnings.catch_warnings():
+    # optuna's plots switch pyplot to the ggplot style globally; rc_context puts the style back
+    with warnings.catch_warnings(), matplotlib.rc_context():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         out: dict[str, CaptionedFigure | Missing] = {}
         out["optimisation history"] = (

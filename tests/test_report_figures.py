@@ -1,4 +1,5 @@
 """Report figures, checked on the matplotlib objects: series, labels, legends, captions."""
+import matplotlib
 import numpy as np
 import optuna
 import pandas as pd
@@ -211,8 +212,10 @@ def make_study(trials: int, report: bool = True) -> optuna.Study:
     return study
 
 
-def test_study_figures_are_made_from_a_study_with_complete_trials(tmp_path):
+def test_study_figures_are_made_from_a_study_with_complete_trials_and_leave_the_style_alone(tmp_path):
+    style = dict(matplotlib.rcParams)
     made = study_figures.study_figures(make_study(8))
+    assert dict(matplotlib.rcParams) == style
     assert list(made) == ["optimisation history", "parameter importances", "parallel coordinates", "intermediate values"]
     for name, item in made.items():
         assert not isinstance(item, Missing), name
