@@ -183,7 +183,8 @@ def paper_table(results: pd.DataFrame, pi: Mapping[str, float], *, selection_cas
                 paper: Mapping[str, tuple[float, float, float]] | None = None) -> CaptionedTable:
     """The paper's form: rows test cases, columns best SEC, best DDPG, PI. The best agent of a
     method is its seed with the highest metric on `selection_case` (the paper picks them on the
-    validation case) and is reported on every test case. `paper` (e.g. PAPER_RESULTS["grid"]) adds
+    validation case) and is reported on every test case, with the improvement in percent of the
+    best SEC agent over the best DDPG agent (stats.improvement_percent). `paper` (e.g. PAPER_RESULTS["grid"]) adds
     the paper's three numbers beside them."""
     _check_results(results, metric)
     test_cases = list(test_cases or dict.fromkeys(results["test_case"]))
@@ -202,6 +203,10 @@ def paper_table(results: pd.DataFrame, pi: Mapping[str, float], *, selection_cas
             column[case] = value if value is not None else f"n/a (seed {best} has no {case} result)"
         columns[label] = column
     columns["PI"] = {case: pi.get(case, NO_PI) for case in test_cases}
+    columns["best SEC over best DDPG (%)"] = {
+        case: stats.improvement_percent(columns["best SEC"][case], columns["best DDPG"][case])
+        if all(isinstance(columns[c][case], float) for c in ("best SEC", "best DDPG"))
+        else "n/a (a best agent has no result)" for case in test_cases}
     if paper is not None:
         for j, label in enumerate(("paper SEC", "paper DDPG", "paper PI")):
             columns[label] = {case: paper[case][j] if case in paper else "n/a (not comparable with the paper)"

@@ -102,8 +102,12 @@ def test_paper_table_reports_the_best_seed_on_the_selection_case_everywhere():
     results = sweep_results()
     made = tables.paper_table(results, PI, selection_case="validation", test_cases=["validation", "steady-state", "load-steps"])
     table = made.table
-    assert list(table.columns) == ["best SEC", "best DDPG", "PI"]
+    assert list(table.columns) == ["best SEC", "best DDPG", "PI", "best SEC over best DDPG (%)"]
     assert list(table.index) == ["validation", "steady-state", "load-steps"]
+    for case in ("validation", "steady-state"):
+        sec, ddpg = table.loc[case, "best SEC"], table.loc[case, "best DDPG"]
+        assert table.loc[case, "best SEC over best DDPG (%)"] == pytest.approx(100 * (ddpg - sec) / ddpg)
+    assert table.loc["load-steps", "best SEC over best DDPG (%)"] == "n/a (a best agent has no result)"
     for column, method in (("best SEC", "sec-ddpg"), ("best DDPG", "ddpg")):
         best = values(results, method, "validation").idxmax()
         assert f"{method}: seed {best}" in made.caption
@@ -155,6 +159,7 @@ def test_paper_table_puts_the_papers_numbers_beside_ours_where_they_are_comparab
     made = tables.paper_table(sweep_results(), PI, selection_case="validation",
                               test_cases=["validation", "steady-state", "hpo"], paper=tables.PAPER_RESULTS["grid"])
     table = made.table
-    assert list(table.columns) == ["best SEC", "best DDPG", "PI", "paper SEC", "paper DDPG", "paper PI"]
+    assert list(table.columns) == ["best SEC", "best DDPG", "PI", "best SEC over best DDPG (%)",
+                                   "paper SEC", "paper DDPG", "paper PI"]
     assert tuple(table.loc["steady-state", ["paper SEC", "paper DDPG", "paper PI"]]) == (-0.0273, -0.0528, -0.0276)
     assert table.loc["hpo", "paper PI"] == "n/a (not comparable with the paper)"
