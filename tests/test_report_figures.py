@@ -9,6 +9,7 @@ from matplotlib.collections import PathCollection, PolyCollection
 from scipy import stats
 
 from envs.errors import InputError
+from envs.registry import get_benchmark
 from reports import boxplots, curves, study_figures, timeseries
 from reports.figures import Missing, save_figure
 
@@ -166,7 +167,7 @@ def trace(controller_offset: float, steps: int = 300) -> pd.DataFrame:
     return pd.concat([frame, second_episode], ignore_index=True)
 
 
-GRID_SIGNALS = [("v_d", "v_ref_d", "V"), ("v_q", "v_ref_q", "V"), ("v_0", "v_ref_0", "V")]
+GRID_SIGNALS = get_benchmark("grid").tracked_signals     # v_d, v_q, v_0 with v_ref_* in V
 
 
 def test_time_series_show_every_signal_and_its_dotted_reference_per_controller_and_window():
