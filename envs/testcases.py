@@ -28,8 +28,12 @@ class ScoredBlocks:
     def blocks(self, steps: int) -> list[slice]:
         raise NotImplementedError
 
+    def block_means(self, rewards: np.ndarray) -> np.ndarray:
+        """The mean per-step reward of each scored block of one episode (the metric is their mean)."""
+        return np.array([rewards[block].mean() for block in self.blocks(len(rewards))])
+
     def __call__(self, rewards: np.ndarray) -> float:
-        return float(np.mean([rewards[block].mean() for block in self.blocks(len(rewards))]))
+        return float(np.mean(self.block_means(rewards)))
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ import sys
 from envs.errors import InputError
 
 # command modules, in the order `sec-hpo --help` lists them
-COMMANDS = ("hpo.train_cmd", "hpo.evaluate_cmd", "hpo.study_cmd", "hpo.sweep_cmd", "hpo.demo_cmd")
+COMMANDS = ("hpo.train_cmd", "hpo.evaluate_cmd", "hpo.study_cmd", "hpo.sweep_cmd", "hpo.report_cmd", "hpo.demo_cmd")
 
 
 def build_parser() -> argparse.ArgumentParser:

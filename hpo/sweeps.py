@@ -392,7 +392,9 @@ class SweepResults:
 
 
 def results(name: str, *, storage_url: str | None = None) -> SweepResults:
-    """Per cell: config, method, seed, key, state, run_dir, error, and `<test case>:<metric>` columns."""
+    """Per cell: config, method, seed, key, state, run_dir, error, progress_steps (training steps
+    reached, where reported), duration_s (of the cell's latest attempt, where it ended) and
+    `<test case>:<metric>` columns."""
     import pandas as pd
 
     study, definition = open_study(storage.resolve_url(storage_url), name, read_only=True)
@@ -403,7 +405,10 @@ def results(name: str, *, storage_url: str | None = None) -> SweepResults:
         cell = trial.user_attrs["cell"]
         row = {"config": cell["config"], "method": cell["method"], "seed": cell["seed"], "key": cell["key"],
                "state": CELL_STATES.get(trial.state, trial.state.name.lower()),
-               "run_dir": trial.user_attrs.get("run_dir"), "error": trial.user_attrs.get("error")}
+               "run_dir": trial.user_attrs.get("run_dir"), "error": trial.user_attrs.get("error"),
+               "progress_steps": trial.user_attrs.get("progress_steps"),
+               "duration_s": (trial.datetime_complete - trial.datetime_start).total_seconds()
+               if trial.datetime_complete and trial.datetime_start else None}
         for case, metrics in trial.user_attrs.get("metrics", {}).items():
             row.update({f"{case}:{key}": value for key, value in metrics.items() if key != "test_case"})
         rows.append(row)

@@ -27,7 +27,9 @@ def study_budget(trials: pd.DataFrame) -> dict[str, Any]:
 
 
 def _seeds(seeds) -> str:
-    return NOT_RECORDED if seeds is None else f"{len(seeds)}: {', '.join(str(s) for s in seeds)}"
+    if seeds is None:
+        return NOT_RECORDED
+    return f"{len(seeds)}: {', '.join(str(s) for s in seeds)}" if len(seeds) else "none"
 
 
 def reproducibility_card(card: Mapping[str, Any], title: str = "Reproducibility card") -> str:

@@ -24,6 +24,9 @@ ONE_SEED = "n/a (fewer than 2 seeds)"
 NO_PI = "n/a (no PI result)"
 NO_PAIR = "n/a (no seed finished by both)"
 
+# The case the paper picks its best agents on (its validation case, SPEC section 7), per benchmark.
+PAPER_SELECTION_CASE: dict[str, str] = {"grid": "validation", "drive": "references"}
+
 # SPEC section 7 (the paper's result tables): best SEC, best DDPG, PI per test case of this tool.
 # The paper's load-step / reference-change rows are left out: their windows are unknown (SPEC 5).
 PAPER_RESULTS: dict[str, dict[str, tuple[float, float, float]]] = {
@@ -177,6 +180,16 @@ def sec_vs_ddpg(results: pd.DataFrame, *, metric: str = "mean_reward", sec: str 
     return CaptionedTable(table, caption)
 
 
+def best_seed(results: pd.DataFrame, method: str, selection_case: str, metric: str = "mean_reward",
+              worst: bool = False) -> int | None:
+    """The seed of `method` with the highest (`worst`: lowest) metric on `selection_case`; ties go
+    to the lowest seed; None without a finished seed."""
+    selection = _values(results, method, selection_case, metric)
+    if selection.empty:
+        return None
+    return int(selection.idxmin() if worst else selection.idxmax())
+
+
 def paper_table(results: pd.DataFrame, pi: Mapping[str, float], *, selection_case: str,
                 metric: str = "mean_reward", sec: str = "sec-ddpg", ddpg: str = "ddpg",
                 test_cases: Sequence[str] | None = None,
@@ -190,12 +203,11 @@ def paper_table(results: pd.DataFrame, pi: Mapping[str, float], *, selection_cas
     test_cases = list(test_cases or dict.fromkeys(results["test_case"]))
     columns, chosen = {}, []
     for label, method in (("best SEC", sec), ("best DDPG", ddpg)):
-        selection = _values(results, method, selection_case, metric)
-        if selection.empty:
+        best = best_seed(results, method, selection_case, metric)
+        if best is None:
             columns[label] = dict.fromkeys(test_cases, f"n/a (no finished seed on {selection_case})")
             chosen.append(f"{method}: none")
             continue
-        best = selection.idxmax()
         chosen.append(f"{method}: seed {best}")
         column = {}
         for case in test_cases:
