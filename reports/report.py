@@ -164,6 +164,8 @@ def overview_section(view: SweepView, status_text: str, out_dir: Path) -> page.S
             table, "Every cell of the sweep that is not done, with its state and the error it recorded."),
             out_dir, "tables/cells_not_done"))
     pi = pd.DataFrame(view.baseline).T.drop(columns="test_case", errors="ignore").astype(float)
+    if not any(REWARDS[1] in view.rewards(case) for case in view.baseline):
+        pi = pi.drop(columns=REWARDS[1], errors="ignore")  # no measurement noise: the same numbers twice
     pi.index.name = "test case"
     entries.append(page.table_entry("PI baseline", tables.CaptionedTable(
         pi, f"The {view.benchmark.name} baseline (PI with the paper's gains) on every test case of the sweep, run "
@@ -265,12 +267,12 @@ class Controllers:
     def __init__(self, view: SweepView, rows: pd.DataFrame, cells: pd.DataFrame):
         from hpo.evaluation import load_agent
 
-        self.view, self.results = view, {}
+        self.view, self.rows, self.results = view, rows, {}
         self.agents: dict[str, Any] = {}
         self.chosen: dict[str, tuple[str, int]] = {}          # controller label -> (method, seed)
         for method, role, worst in ((SEC, "best", False), (DDPG, "best", False), (SEC, "worst", True)):
             seed = tables.best_seed(rows, method, view.selection_case, worst=worst)
-            if seed is None or method not in view.methods:
+            if seed is None:
                 continue
             label = f"{role} {method.upper()} (seed {seed})"
             if any(chosen == (method, seed) for chosen in self.chosen.values()):
@@ -302,7 +304,7 @@ class Controllers:
         if label == "PI":
             return self.view.baseline.get(case_name, {}).get("mean_reward")
         method, seed = self.chosen[label]
-        rows = self.view.per_seed
+        rows = self.rows
         value = rows.loc[(rows["method"] == method) & (rows["seed"] == seed) & (rows["test_case"] == case_name),
                          "mean_reward"]
         return float(value.iloc[0]) if len(value) and np.isfinite(value.iloc[0]) else None
@@ -339,6 +341,8 @@ def best_agent_figures(view: SweepView, label: str, rows: pd.DataFrame, cells: p
         case = bench.test_case(STEADY_STATE)
         blocks = {name: block_means(controllers.run(name, STEADY_STATE), case.metric) for name in controllers.controllers}
         made = boxplots.steady_state_boxplot(blocks, title=f"{bench.name} steady state")
+        axes = made.figure.axes[0]  # long controller names: the seed on a second tick line
+        axes.set_xticks(axes.get_xticks(), labels=[t.get_text().replace(" (", "\n(") for t in axes.get_xticklabels()])
         made.caption += f" {selection}." + _reproduced(controllers, STEADY_STATE)
         entries.append(page.figure_entry("Steady-state blocks: best agents and PI", made, out_dir,
                                          _stem(view, label, "steady_state_blocks")))
@@ -452,7 +456,7 @@ def card_data(view: SweepView, studies: dict) -> dict[str, Any]:
     for config in problem.configs:
         for method, values in config.configs.items():
             paper = schema.paper_config(view.benchmark.name, method, problem.algo)
-            changed = {k: v for k, v in values.items() if paper.get(k) != v}
+            changed = {k: f"{v:.4g}" if isinstance(v, float) else v for k, v in values.items() if paper.get(k) != v}
             incumbents[f"{method} ({config.label}; fields that differ from the paper's)"] = changed or {"(none)": "-"}
     records = [read_run_record(d) for d in view.cells.loc[view.cells["state"] == "done", "run_dir"]]
     data = {"search_space": space, "budget": budget, "tuning_seeds": tuning, "test_seeds": list(problem.seeds),
