@@ -194,16 +194,21 @@ def learning_curves(view: SweepView, label: str, cells: pd.DataFrame, out_dir: P
     from hpo.runs import RunDirectory
 
     done = cells[cells["state"] == "done"]
-    by_method = {m: [RunDirectory(d).read_curve() for d in done.loc[done["method"] == m, "run_dir"]]
-                 for m in view.methods}
-    by_method = {m: runs for m, runs in by_method.items() if runs}
+    by_method, unreadable = {}, []
+    for cell in done.itertuples():
+        try:
+            by_method.setdefault(cell.method, []).append(RunDirectory(cell.run_dir).read_curve())
+        except OSError:
+            unreadable.append(f"{cell.method} seed {cell.seed}")
+    by_method = {m: by_method[m] for m in view.methods if m in by_method}
     title = f"Learning curves, {view.benchmark.name}"
     if not by_method:
-        return page.MissingEntry(title, f"no cell of configuration {label} is done")
+        return page.MissingEntry(title, f"no done cell of configuration {label} has a readable learning curve")
     made = curves.learning_curve_figure(by_method, band=band, title=f"{view.benchmark.name}: {label}")
     absent = [m for m in view.methods if m not in by_method]
-    if absent and not isinstance(made, Missing):
-        made.caption += f" No finished run of {', '.join(absent)}."
+    if not isinstance(made, Missing):
+        made.caption += f" No finished run of {', '.join(absent)}." if absent else ""
+        made.caption += f" Without a readable curve.csv: {', '.join(unreadable)}." if unreadable else ""
     return page.figure_entry(title, made, out_dir, _stem(view, label, "learning_curves"))
 
 
@@ -331,7 +336,10 @@ def _reproduced(controllers: Controllers, case_name: str) -> str:
 def best_agent_figures(view: SweepView, label: str, rows: pd.DataFrame, cells: pd.DataFrame,
                        out_dir: Path) -> list[page.Entry]:
     bench = view.benchmark
-    controllers = Controllers(view, rows, cells)
+    try:
+        controllers = Controllers(view, rows, cells)
+    except (OSError, ValueError) as exc:  # a done cell's saved model is gone or unreadable
+        return [page.MissingEntry("Best agents", f"a best agent's saved model cannot be loaded: {exc}")]
     selection = f"best = highest mean_reward on {view.selection_case}"
     if not controllers.agents:
         return [page.MissingEntry("Best agents", f"no finished seed of {', '.join(view.methods)} on "

@@ -115,7 +115,8 @@ def test_study_files_are_valid_and_paper_files_are_the_paper_config():
     # studies/runs/ holds run files only (one agent each); study definitions are in studies/search/
     files = sorted(STUDIES.glob("*.yaml"))
     assert {f.stem for f in files} == {f"{kind}_{b}_{m}" for kind in ("paper", "authors", "small")
-                                      for b in ("grid", "drive") for m in ("sec", "ddpg")}
+                                      for b in ("grid", "drive") for m in ("sec", "ddpg")} \
+        | {"tiny_grid_sec", "tiny_drive_sec"}  # the demo pipeline's (studies/paper/demo.yaml)
     for path in files:
         spec = schema.read_run_file(path)
         if path.stem.startswith("paper_"):
