@@ -18,8 +18,8 @@ WORD_MAX = 200          # longest word (a value, a path) an error line shows in 
 LINE_MAX = 1000         # longest error line
 
 # command modules, in the order `sec-hpo --help` lists them
-COMMANDS = ("hpo.train_cmd", "hpo.evaluate_cmd", "hpo.study_cmd", "hpo.sweep_cmd", "hpo.storage_cmd",
-            "hpo.demo_cmd")
+COMMANDS = ("hpo.train_cmd", "hpo.evaluate_cmd", "hpo.study_cmd", "hpo.sweep_cmd", "hpo.report_cmd",
+            "hpo.storage_cmd", "hpo.demo_cmd")
 
 
 def build_parser() -> argparse.ArgumentParser:
