@@ -69,16 +69,23 @@ def package_versions() -> dict[str, str]:
 
 
 def git_revision(repo: Path = Path(__file__).resolve().parents[1]) -> str:
-    """HEAD's commit, read from .git directly (no git binary needed); 'unknown' outside a repo."""
+    """HEAD's commit, read from .git directly (no git binary needed); 'unknown' outside a repo.
+
+    In a linked worktree .git is a file naming the worktree's git directory, whose `commondir`
+    holds the branches."""
     git = repo / ".git"
     try:
+        if git.is_file():
+            git = (repo / git.read_text().strip().removeprefix("gitdir: ")).resolve()
+        common = (git / (git / "commondir").read_text().strip()).resolve() if (git / "commondir").is_file() else git
         head = (git / "HEAD").read_text().strip()
         if not head.startswith("ref: "):
             return head
         ref = head[5:]
-        if (git / ref).is_file():
-            return (git / ref).read_text().strip()
-        for line in (git / "packed-refs").read_text().splitlines():
+        for base in (git, common):
+            if (base / ref).is_file():
+                return (base / ref).read_text().strip()
+        for line in (common / "packed-refs").read_text().splitlines():
             if line.endswith(" " + ref):
                 return line.split()[0]
     except OSError:
