@@ -1,15 +1,21 @@
 """Executors start the workers of a study or sweep. A worker is `target(Worker)`: a picklable
 function that opens the storage by URL and runs trials until there are none left (hpo.workers),
-so an executor only decides where those functions run.
+so an executor only decides where those functions — or the objectives they call — run.
 
 - `local`: one spawned process per worker on this machine (hpo.workers.run_pool).
+- `dask`: one driver thread per worker that holds the trials, their leases and the storage, and
+  runs each trial's objective on a dask.distributed worker (hpo.dask_executor): on the scheduler
+  at `scheduler`, else on a LocalCluster started for the run.
 """
 from __future__ import annotations
 
+import functools
 from typing import Callable, Protocol, Sequence
 
 from envs.errors import InputError
 from hpo import workers
+
+EXECUTORS = ("local", "dask")
 
 
 class StartWorkers(Protocol):
@@ -17,10 +23,18 @@ class StartWorkers(Protocol):
                  on_tick: Callable[[], None] | None = None) -> None: ...
 
 
-EXECUTORS: dict[str, StartWorkers] = {"local": workers.run_pool}
-
-
-def get_executor(name: str) -> StartWorkers:
+def get_executor(name: str, scheduler: str | None = None) -> StartWorkers:
+    """The executor `name`; `scheduler` (a dask scheduler address) only for dask."""
     if name not in EXECUTORS:
         raise InputError(f"--executor {name!r}: choose one of {', '.join(EXECUTORS)}")
-    return EXECUTORS[name]
+    if name == "local":
+        if scheduler is not None:
+            raise InputError("--scheduler: only with --executor dask")
+        return workers.run_pool
+    try:
+        import distributed  # noqa: F401  (only to refuse the executor where dask is missing)
+    except ImportError as exc:
+        raise InputError(f"--executor dask: dask.distributed is not installed ({exc}); "
+                         "pip install 'dask[distributed]'") from None
+    from hpo import dask_executor
+    return functools.partial(dask_executor.run_workers, scheduler=scheduler)

@@ -42,6 +42,14 @@ def register(subparsers) -> None:
     resume.add_argument("--force", action="store_true", help="adopt a changed definition")
     resume.set_defaults(func=run_resume)
 
+    worker = commands.add_parser("worker", help="run trials of an existing study in this process (cluster nodes)",
+                                 description="Take trials of the study until its budget is reached; start and "
+                                             "stop one on any node at any time (SIGTERM fails the running trial "
+                                             "and re-queues it). The storage must be shared, e.g. PostgreSQL.")
+    worker.add_argument("name", help="study name")
+    add_worker_options(worker)
+    worker.set_defaults(func=run_worker)
+
     status = commands.add_parser("status", help="trial counts, best trial, running and stale trials")
     status.add_argument("name", help="study name")
     status.set_defaults(func=run_status)
@@ -60,8 +68,38 @@ def register(subparsers) -> None:
     best.add_argument("--out", required=True, metavar="config.yaml", help="output file")
     best.set_defaults(func=run_best)
 
-    for sub in (launch, resume, status, export, best):
+    for sub in (launch, resume):
+        add_executor_options(sub)
+    for sub in (launch, resume, worker, status, export, best):
         sub.add_argument("--storage", metavar="URL", help=STORAGE_HELP)
+
+
+def add_executor_options(parser) -> None:
+    parser.add_argument("--executor", choices=("local", "dask"), default="local",
+                        help="local: worker processes here; dask: objectives on dask.distributed workers, "
+                             "storage and leases kept by this process")
+    parser.add_argument("--scheduler", metavar="ADDRESS", help="dask scheduler, e.g. tcp://node1:8786 (default: "
+                                                               "a LocalCluster of --workers processes)")
+
+
+def add_worker_options(parser) -> None:
+    parser.add_argument("--index", type=int, default=0, help="this worker's number in its trials' records "
+                                                             "(e.g. $SLURM_ARRAY_TASK_ID)")
+
+
+def serve(start, command: str, name: str) -> int:
+    """Run a worker command's `start()`: 0 when nothing is left, 130 when stopped by a signal."""
+    from hpo import workers
+
+    _log_setup()
+    try:
+        result = start()
+    except workers.Interrupted as exc:
+        print(f"sec-hpo: worker stopped by {exc}: its running trial was failed and re-queued; any worker or "
+              f"`sec-hpo {command} resume {name}` continues", file=sys.stderr)
+        return 130
+    print(result.text())
+    return 0
 
 
 def _log_setup() -> None:
@@ -100,14 +138,26 @@ def run_launch(args: argparse.Namespace) -> int:
     name = args.name if args.name is not None else Path(args.definition).stem
     return _run_study(lambda: studies.launch(args.definition, name=name, storage_url=args.storage,
                                              trials=args.trials, workers=args.workers,
-                                             enqueue_paper=args.enqueue_paper), name, args.storage)
+                                             enqueue_paper=args.enqueue_paper, executor=args.executor,
+                                             scheduler=args.scheduler), name, args.storage)
 
 
 def run_resume(args: argparse.Namespace) -> int:
     from hpo import studies
     return _run_study(lambda: studies.resume(args.name, storage_url=args.storage, trials=args.trials,
                                              workers=args.workers, definition_path=args.definition,
-                                             force=args.force), args.name, args.storage)
+                                             force=args.force, executor=args.executor, scheduler=args.scheduler),
+                      args.name, args.storage)
+
+
+def run_worker(args: argparse.Namespace) -> int:
+    from hpo import storage, studies
+
+    def start():
+        url = storage.resolve_url(args.storage)
+        studies.serve(url, args.name, index=args.index)
+        return studies.status(args.name, storage_url=url)
+    return serve(start, "study", args.name)
 
 
 def run_status(args: argparse.Namespace) -> int:

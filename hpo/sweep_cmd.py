@@ -9,7 +9,7 @@ import argparse
 import json
 import sys
 
-from hpo.study_cmd import STORAGE_HELP
+from hpo.study_cmd import STORAGE_HELP, add_executor_options, add_worker_options, serve
 
 
 def register(subparsers) -> None:
@@ -39,6 +39,8 @@ def register(subparsers) -> None:
     run.add_argument("--allow-tuning-seeds", action="store_true",
                      help="allow seeds the source study tuned on (study:NAME only; results then overfit)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.add_argument("--create-only", action="store_true", help="create the sweep and queue its cells; train "
+                                                                 "nothing (workers or `resume` do)")
     run.set_defaults(func=run_run)
 
     resume = commands.add_parser("resume", help="continue a sweep: killed and failed cells run again",
@@ -49,6 +51,14 @@ def register(subparsers) -> None:
     resume.add_argument("--no-progress", action="store_true", help="no progress bar")
     resume.set_defaults(func=run_resume)
 
+    worker = commands.add_parser("worker", help="train cells of an existing sweep in this process (cluster nodes)",
+                                 description="Take queued cells of the sweep until none are left; start and stop "
+                                             "one on any node at any time (SIGTERM fails the running cell and "
+                                             "re-queues it). The storage must be shared, e.g. PostgreSQL.")
+    worker.add_argument("name", help="sweep name")
+    add_worker_options(worker)
+    worker.set_defaults(func=run_worker)
+
     status = commands.add_parser("status", help="per method: done, running, failed, pending; throughput, ETA")
     status.add_argument("name", help="sweep name")
     status.add_argument("--json", action="store_true", help="one JSON object with a `runs` list")
@@ -57,7 +67,9 @@ def register(subparsers) -> None:
     listing = commands.add_parser("list", help="the sweeps in the storage")
     listing.set_defaults(func=run_list)
 
-    for sub in (run, resume, status, listing):
+    for sub in (run, resume):
+        add_executor_options(sub)
+    for sub in (run, resume, worker, status, listing):
         sub.add_argument("--storage", metavar="URL", help=STORAGE_HELP)
 
 
@@ -81,14 +93,22 @@ def run_run(args: argparse.Namespace) -> int:
     return _guarded(lambda: sweeps.run(config=args.config, benchmark=args.benchmark, methods=args.methods,
                                        seeds=args.seeds, steps=args.steps, workers=args.workers, name=args.name,
                                        test_cases=args.testcases, storage_url=args.storage, root=args.root,
-                                       allow_tuning_seeds=args.allow_tuning_seeds, progress=not args.no_progress),
+                                       allow_tuning_seeds=args.allow_tuning_seeds, executor=args.executor,
+                                       scheduler=args.scheduler, progress=not args.no_progress,
+                                       create_only=args.create_only),
                     args.name)
 
 
 def run_resume(args: argparse.Namespace) -> int:
     from hpo import sweeps
     return _guarded(lambda: sweeps.resume(args.name, storage_url=args.storage, workers=args.workers,
+                                          executor=args.executor, scheduler=args.scheduler,
                                           progress=not args.no_progress), args.name)
+
+
+def run_worker(args: argparse.Namespace) -> int:
+    from hpo import sweeps
+    return serve(lambda: sweeps.serve(args.name, storage_url=args.storage, index=args.index), "sweep", args.name)
 
 
 def run_status(args: argparse.Namespace) -> int:

@@ -29,7 +29,8 @@ from optuna.trial import FrozenTrial, TrialState
 from envs.errors import InputError
 from hpo import lease, schema, storage
 from hpo.studies.definition import MAX_SEED, StudyDefinition, describe_changes, fingerprint, fingerprint_parts
-from hpo.studies.engine import open_study, run as run_study, store_definition
+from hpo.executors import get_executor
+from hpo.studies.engine import open_study, run as run_study, serve as serve_study, store_definition
 from hpo.studies.sweep_problem import SweepConfig, SweepProblem
 
 DEFAULT_ROOT = Path("runs") / "sweeps"
@@ -116,8 +117,8 @@ def _from_study(text: str, methods: list[str], storage_url: str | None) -> Confi
 def run(*, config: str = "paper", benchmark: str | None = None, methods: list[str] | None = None,
         seeds: str | list[int], steps: int | None = None, workers: int = 1, name: str,
         test_cases: list[str] | None = None, storage_url: str | None = None, root: str | Path | None = None,
-        allow_tuning_seeds: bool = False, executor: str = "local", progress: bool = True,
-        create_only: bool = False) -> SweepStatus:
+        allow_tuning_seeds: bool = False, executor: str = "local", scheduler: str | None = None,
+        progress: bool = True, create_only: bool = False) -> SweepStatus:
     """Create sweep `name` (or add new seeds to it) and train its cells that are not done
     (`create_only`: only create and enqueue; `resume` or workers train them later)."""
     from envs.registry import get_benchmark
@@ -153,6 +154,7 @@ def run(*, config: str = "paper", benchmark: str | None = None, methods: list[st
         raise InputError(f"--workers {workers} must be in [1, 4096]")
     root = Path(root) if root is not None else DEFAULT_ROOT / name
     storage.check_writable(url)
+    get_executor(executor, scheduler)
 
     existing = storage.study_exists(url, name)
     stored_seeds: list[int] = []
@@ -183,7 +185,7 @@ def run(*, config: str = "paper", benchmark: str | None = None, methods: list[st
     enqueue_cells(study, definition)
     if create_only:
         return status(name, storage_url=url)
-    return _run(url, name, executor=executor, progress=progress)
+    return _run(url, name, executor=executor, scheduler=scheduler, progress=progress)
 
 
 def _seed_text(seeds: list[int]) -> str:
@@ -202,8 +204,9 @@ def enqueue_cells(study: optuna.Study, definition: StudyDefinition) -> int:
 
 
 def resume(name: str, *, storage_url: str | None = None, workers: int | None = None, executor: str = "local",
-           progress: bool = True) -> SweepStatus:
+           scheduler: str | None = None, progress: bool = True) -> SweepStatus:
     """Continue a sweep: killed cells (stale) and failed ones (up to the retry cap) run again."""
+    get_executor(executor, scheduler)
     url = storage.resolve_url(storage_url)
     study, definition = _open_sweep(url, name)
     if workers is not None:
@@ -215,7 +218,16 @@ def resume(name: str, *, storage_url: str | None = None, workers: int | None = N
     for trial in latest.values():
         if trial.state == TrialState.FAIL:
             lease.requeue(study, trial, policy=definition.lease, reason=f"sweep resume after: {trial.user_attrs.get('error', trial.user_attrs.get('fail_reason', 'failure'))}"[:300])
-    return _run(url, name, executor=executor, progress=progress)
+    return _run(url, name, executor=executor, scheduler=scheduler, progress=progress)
+
+
+def serve(name: str, *, storage_url: str | None = None, index: int = 0) -> SweepStatus:
+    """Train cells of sweep `name` in this process until none are queued (`sweep worker`)."""
+    url = storage.resolve_url(storage_url)
+    study, definition = _open_sweep(url, name)
+    _store_baseline(study, definition)
+    serve_study(url, name, index=index)
+    return status(name, storage_url=url)
 
 
 def _open_sweep(url: str, name: str) -> tuple[optuna.Study, StudyDefinition]:
@@ -225,12 +237,12 @@ def _open_sweep(url: str, name: str) -> tuple[optuna.Study, StudyDefinition]:
     return study, definition
 
 
-def _run(url: str, name: str, *, executor: str, progress: bool) -> SweepStatus:
+def _run(url: str, name: str, *, executor: str, scheduler: str | None, progress: bool) -> SweepStatus:
     study, definition = _open_sweep(url, name)
     _store_baseline(study, definition)
     bar = _Progress(study, len(definition.problem.cells(definition.benchmark)), name) if progress else None
     try:
-        run_study(url, name, executor=executor, on_tick=bar.update if bar else None)
+        run_study(url, name, executor=executor, scheduler=scheduler, on_tick=bar.update if bar else None)
     finally:
         if bar:
             bar.close()

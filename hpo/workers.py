@@ -15,6 +15,7 @@ worker (`halted` study attr) and exits the worker with CODE_ERROR_EXIT; the pool
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import multiprocessing
 import multiprocessing.connection
@@ -50,10 +51,18 @@ class WorkerError(RuntimeError):
     """A worker process stopped on a code error (its traceback went to stderr)."""
 
 
+class WorkLost(RuntimeError):
+    """The process that ran a trial's objective elsewhere died (e.g. a dask worker, too often):
+    the trial is failed and re-queued, the study goes on."""
+
+
 @dataclass(frozen=True)
 class Worker:
     index: int
     seed: int
+    # where objectives run when not in this thread: remote(objective, trial) -> value (hpo.dask_executor)
+    remote: Callable[[Callable[[optuna.Trial], float], optuna.Trial], float] | None = None
+    signals: StopSignals | None = None      # this worker's stop requests (default: the process's signals)
 
 
 class StopSignals:
@@ -237,7 +246,9 @@ def run_trials(worker: Worker, study: optuna.Study, objective: Callable[[optuna.
     A trial without a `seed` user attr gets `trial_seed(trial.number)`. A new trial that turns out
     to exceed the budget (another worker took the last slot at the same moment) is given back:
     failed with `given_back` set, before it ran anything."""
-    signals = signals or StopSignals.install()
+    signals = signals or worker.signals or StopSignals.install()
+    if worker.remote is not None:
+        objective = functools.partial(worker.remote, objective)
     holder = lease.Holder.current(worker.index)
     while not signals.received:
         lease.reap_stale(study, policy)
@@ -283,6 +294,10 @@ def run_trial(study: optuna.Study, trial: optuna.Trial, objective: Callable[[opt
             raise
         except optuna.exceptions.UpdateFinishedTrialError:
             raise
+        except WorkLost as exc:
+            reason = str(exc)
+            lease.requeue(study, _finish(study, trial, start, TrialState.FAIL, fail_reason=reason),
+                          policy=policy, reason=reason)
         except Exception as exc:
             error = f"{type(exc).__name__}: {exc}"
             failed = _finish(study, trial, start, TrialState.FAIL, fail_reason=f"code error: {error}")

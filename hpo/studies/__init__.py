@@ -4,12 +4,12 @@
   samplers and pruners;
 - `problems`: the kinds of study problem (`agent_problem`, `pi_problem`), which parse their part
   of the definition, sign it, run trials, give the paper's parameters and write the best run file;
-- `engine`: launch and resume (worker processes, leases, the budget);
+- `engine`: launch, resume and serve (worker processes, leases, the budget);
 - `results`: status, the trials table (export) and the best trial's run file.
 """
 from hpo.studies.definition import (StudyDefinition, describe_changes, fingerprint, fingerprint_parts,
                                     load_definition, parse_definition)
-from hpo.studies.engine import launch, open_study, resume
+from hpo.studies.engine import launch, open_study, resume, serve
 from hpo.studies.problems import diverged
 from hpo.studies.results import StudyStatus, best, export, status, trials_frame
 
@@ -21,4 +21,4 @@ def paper_params(definition: StudyDefinition) -> dict:
 
 __all__ = ["StudyDefinition", "StudyStatus", "best", "describe_changes", "diverged", "export", "fingerprint",
            "fingerprint_parts", "launch", "load_definition", "open_study", "paper_params", "parse_definition",
-           "resume", "status", "trials_frame"]
+           "resume", "serve", "status", "trials_frame"]

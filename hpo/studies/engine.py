@@ -59,16 +59,18 @@ def _study_worker(url: str, name: str, worker: worker_pool.Worker) -> None:
                            queued_only=definition.problem.queued_only)
 
 
-def run(url: str, name: str, *, executor: str = "local", on_tick: Callable[[], None] | None = None) -> None:
+def run(url: str, name: str, *, executor: str = "local", scheduler: str | None = None,
+        on_tick: Callable[[], None] | None = None) -> None:
     """Run the stored definition of study `name` to its budget in worker processes started by
-    `executor` (hpo.executors); `on_tick()` is called about once a second meanwhile (progress).
+    `executor` (hpo.executors; `scheduler`: a dask scheduler's address); `on_tick()` is called about
+    once a second meanwhile (progress).
 
     A pool ends short of the budget when a worker was killed after the others had stopped
     taking trials; its re-queued trial then gets a new pool, as long as pools make progress.
     """
     from hpo.executors import get_executor
 
-    start_workers = get_executor(executor)
+    start_workers = get_executor(executor, scheduler)
     study, definition = open_study(url, name)
     queued_only = definition.problem.queued_only
     launch_number = int(study.user_attrs.get("launches", 0)) + 1
@@ -96,7 +98,8 @@ def _given(trials: int | None, workers: int | None) -> dict[str, int]:
 
 
 def launch(path: str | Path, *, name: str | None = None, storage_url: str | None = None,
-           trials: int | None = None, workers: int | None = None, enqueue_paper: bool = False):
+           trials: int | None = None, workers: int | None = None, enqueue_paper: bool = False,
+           executor: str = "local", scheduler: str | None = None):
     """Create the study of definition file `path` (name: the file's stem) and run it to its budget."""
     from hpo.studies.results import status
 
@@ -108,16 +111,19 @@ def launch(path: str | Path, *, name: str | None = None, storage_url: str | None
     params = definition.problem.paper_params(definition) if enqueue_paper else None
     url = storage.resolve_url(storage_url)
     storage.check_writable(url)
+    from hpo.executors import get_executor
+    get_executor(executor, scheduler)       # a bad --executor is refused before the study is made
     study = storage.create_study(storage.open_storage(url, create=True), name)
     store_definition(study, definition, str(Path(path).resolve()), overrides)
     if params is not None:
         study.enqueue_trial(params, user_attrs={"source": "paper"})
-    run(url, name)
+    run(url, name, executor=executor, scheduler=scheduler)
     return status(name, storage_url=url)
 
 
 def resume(name: str, *, storage_url: str | None = None, trials: int | None = None, workers: int | None = None,
-           definition_path: str | Path | None = None, force: bool = False):
+           definition_path: str | Path | None = None, force: bool = False, executor: str = "local",
+           scheduler: str | None = None):
     """Continue a study: reap its stale trials, then run to its budget (`trials` changes it).
 
     The definition is re-read from `definition_path`, else from the file the study was launched
@@ -127,6 +133,8 @@ def resume(name: str, *, storage_url: str | None = None, trials: int | None = No
     """
     from hpo.studies.results import status
 
+    from hpo.executors import get_executor
+    get_executor(executor, scheduler)
     url = storage.resolve_url(storage_url)
     study, stored = open_study(url, name)
     source = str(Path(definition_path).resolve()) if definition_path is not None else study.user_attrs.get("source")
@@ -142,8 +150,23 @@ def resume(name: str, *, storage_url: str | None = None, trials: int | None = No
         log.warning("study %s adopts the changed definition (%s)", name, changes)
     _warn_provenance(name, study.user_attrs.get("provenance", {}))
     store_definition(study, definition, source, overrides)
-    run(url, name)
+    run(url, name, executor=executor, scheduler=scheduler)
     return status(name, storage_url=url)
+
+
+def serve(url: str, name: str, *, index: int = 0) -> None:
+    """Run trials of study `name` in this process until none are left (`study worker`, `sweep
+    worker`: any node may start one at any time). SIGTERM/SIGINT end the running trial as failed
+    and re-queued, then raise hpo.workers.Interrupted."""
+    import secrets
+
+    open_study(url, name)       # refuses a missing study or one without a definition
+    signals = worker_pool.StopSignals.install()
+    seed = secrets.randbits(31)  # the sampler's: with workers coming and going a run is not replayable anyway
+    log.info("worker %d (sampler seed %d) on study %s", index, seed, name)
+    _study_worker(url, name, worker_pool.Worker(index, seed, signals=signals))
+    if signals.received:
+        raise worker_pool.Interrupted(signals.received)
 
 
 def _warn_provenance(name: str, launched: dict[str, Any]) -> None:
