@@ -1,0 +1,177 @@
+"""Scale-out: sweeps and studies on the dask executor (a LocalCluster of 2 worker processes), sweep
+workers on the real PostgreSQL server (tests/postgres_server.py) with kill -9, SIGTERM and resume,
+and `storage copy` of a sweep. Tiny networks and budgets (test_sweeps' run file)."""
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from optuna.trial import TrialState
+
+from envs.errors import InputError
+from hpo import lease, storage, studies, sweeps
+from hpo.cli import main
+from test_postgres import assert_same_trials
+from test_studies import pi_study
+from test_sweeps import run_file
+
+pytestmark = pytest.mark.slow
+REPO = Path(__file__).resolve().parents[1]
+SEEDS = "0-1"
+
+
+def dask_or_skip():
+    pytest.importorskip("distributed", reason="dask.distributed is not installed (pip install 'dask[distributed]')")
+
+
+def sweep_args(tmp_path: Path, url: str, name: str, seeds: str = SEEDS, **extra) -> dict:
+    return dict(config=str(run_file(tmp_path)), methods=["sec-ddpg", "ddpg"], seeds=seeds, workers=2, name=name,
+                test_cases=["steady-state"], storage_url=url, root=tmp_path / name, progress=False, **extra)
+
+
+def per_seed(url: str, name: str) -> dict:
+    cells = sweeps.results(name, storage_url=url).cells
+    assert (cells["state"] == "done").all(), cells[["method", "seed", "state", "error"]].to_string()
+    columns = [c for c in cells.columns if c.startswith("steady-state:")]
+    return {(row["method"], row["seed"]): tuple(row[c] for c in columns) for _, row in cells.iterrows()}
+
+
+def trials_per_cell(url: str, name: str) -> dict[str, list]:
+    cells: dict[str, list] = {}
+    for t in storage.load_study(storage.open_storage(url), name).get_trials():
+        cells.setdefault(t.user_attrs["cell"]["key"], []).append(t)
+    return cells
+
+
+def running_cells(url: str, name: str, attr: str) -> list:
+    """RUNNING cells that have trained a while and record `attr` (none while the sweep is made: [])."""
+    try:
+        study = storage.load_study(storage.open_storage(url), name)
+    except InputError:
+        return []
+    return [t for t in study.get_trials(states=(TrialState.RUNNING,)) if attr in t.user_attrs
+            and t.user_attrs.get("progress_steps", 0) > 0]
+
+
+def wait_for(condition, timeout_s: float = 240.0, what: str = "the sweep to get there"):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        found = condition()
+        if found:
+            return found
+        time.sleep(0.2)
+    pytest.fail(f"timed out waiting for {what}")
+
+
+def cli(tmp_path: Path, *args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "hpo.cli", *args], cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(REPO)},
+                            start_new_session=True)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """An uninterrupted sweep of 2 methods x 2 seeds with the local executor, on SQLite."""
+    tmp_path = tmp_path_factory.mktemp("reference")
+    url = f"sqlite:///{tmp_path / 'ref.db'}"
+    sweeps.run(**sweep_args(tmp_path, url, "ref"))
+    return url, per_seed(url, "ref")
+
+
+@pytest.mark.dask
+def test_a_sweep_on_dask_gives_the_per_seed_metrics_of_the_local_executor(reference, tmp_path):
+    dask_or_skip()
+    url = f"sqlite:///{tmp_path / 'd.db'}"
+    sweeps.run(**sweep_args(tmp_path, url, "d"), executor="dask")
+    assert per_seed(url, "d") == reference[1]
+    cells = trials_per_cell(url, "d")
+    assert all(len(trials) == 1 and trials[0].state == TrialState.COMPLETE for trials in cells.values())
+    # the objectives ran in dask's worker processes; this process held the trials
+    assert {t.user_attrs["pid"] for trials in cells.values() for t in trials} == {os.getpid()}
+    assert os.getpid() not in {t.user_attrs["dask_pid"] for trials in cells.values() for t in trials}
+
+
+@pytest.mark.dask
+def test_killing_a_dask_worker_mid_cell_then_resume_trains_nothing_twice(reference, tmp_path):
+    dask_or_skip()
+    url = f"sqlite:///{tmp_path / 'k.db'}"
+    driver = cli(tmp_path, "sweep", "run", "--config", str(run_file(tmp_path)), "--methods", "sec-ddpg", "ddpg",
+                 "--seeds", SEEDS, "--workers", "2", "--name", "k", "--testcases", "steady-state",
+                 "--root", str(tmp_path / "k"), "--no-progress", "--executor", "dask", "--storage", url)
+    victim = wait_for(lambda: running_cells(url, "k", "dask_pid"), what="a cell training on a dask worker")[0]
+    os.kill(victim.user_attrs["dask_pid"], signal.SIGKILL)
+    _, err = driver.communicate(timeout=600)
+    assert driver.returncode == 0, err
+
+    sweeps.resume("k", storage_url=url, progress=False)
+    cells = trials_per_cell(url, "k")
+    # dask ran the killed cell's objective again on a live worker, under the same trial
+    assert all(len(trials) == 1 and trials[0].state == TrialState.COMPLETE for trials in cells.values())
+    again = cells[victim.user_attrs["cell"]["key"]][0]
+    assert again.number == victim.number and again.user_attrs["dask_pid"] != victim.user_attrs["dask_pid"]
+    assert len({t.user_attrs["run_dir"] for trials in cells.values() for t in trials}) == len(cells) == 4
+    assert per_seed(url, "k") == reference[1]
+
+
+@pytest.mark.dask
+def test_a_study_on_dask_keeps_its_exact_budget(tmp_path):
+    dask_or_skip()
+    url = f"sqlite:///{tmp_path / 's.db'}"
+    assert main(["study", "launch", str(pi_study(tmp_path / "pi.yaml", trials=6)), "--name", "pi",
+                 "--executor", "dask", "--storage", url]) == 0
+    trials = storage.load_study(storage.open_storage(url), "pi").get_trials()
+    complete = [t for t in trials if t.state == TrialState.COMPLETE]
+    assert not [t for t in trials if t.state in (TrialState.RUNNING, TrialState.WAITING)]
+    assert len(complete) == 6 and len({tuple(sorted(t.params.items())) for t in complete}) == 6
+    assert all("dask_pid" in t.user_attrs and "mean_reward_noise_free" in t.user_attrs for t in complete)
+
+
+@pytest.mark.postgres
+def test_two_sweep_workers_on_postgres_survive_kill_9_and_sigterm(reference, tmp_path, postgres_url):
+    sweeps.run(**sweep_args(tmp_path, postgres_url, "p", seeds="0-2"), create_only=True)
+    first, second = (cli(tmp_path, "sweep", "worker", "p", "--index", str(i), "--storage", postgres_url)
+                     for i in (0, 1))
+
+    def done_and_running():
+        cells = trials_per_cell(postgres_url, "p")
+        done = [key for key, trials in cells.items() if trials[-1].state == TrialState.COMPLETE]
+        running = running_cells(postgres_url, "p", "pid")
+        return (done, running) if done and {t.user_attrs["pid"] for t in running} == {first.pid, second.pid} else None
+
+    done, running = wait_for(done_and_running, what="a finished cell and both workers mid-cell")
+    by_pid = {t.user_attrs["pid"]: t for t in running}
+    os.kill(first.pid, signal.SIGKILL)
+    os.kill(second.pid, signal.SIGTERM)
+    _, err = second.communicate(timeout=120)
+    assert second.returncode == 130 and "failed and re-queued" in err, err
+    first.communicate(timeout=30)
+
+    sweeps.resume("p", storage_url=postgres_url, progress=False)
+    trials = {t.number: t for t in storage.load_study(storage.open_storage(postgres_url), "p").get_trials()}
+    cells = trials_per_cell(postgres_url, "p")
+    assert len(cells) == 6 and all(ts[-1].state == TrialState.COMPLETE for ts in cells.values())
+    assert all(len(cells[key]) == 1 for key in done)          # finished cells were not trained again
+    for pid, reason in ((first.pid, "is gone"), (second.pid, "interrupted by SIGTERM")):
+        stopped = trials[by_pid[pid].number]
+        assert stopped.state == TrialState.FAIL and reason in stopped.user_attrs["fail_reason"]
+        retries = [t for t in trials.values() if lease.retried_from(t) == stopped.number]
+        assert len(retries) == 1 and retries[0].state == TrialState.COMPLETE
+    assert {k: v for k, v in per_seed(postgres_url, "p").items() if k[1] in (0, 1)} == reference[1]
+
+
+@pytest.mark.postgres
+def test_storage_copy_of_a_sweep_to_postgres_and_back_keeps_every_cell(reference, tmp_path, postgres_url):
+    url, _ = reference
+    back_url = f"sqlite:///{tmp_path / 'back.db'}"
+    assert main(["storage", "copy", url, postgres_url, "--study", "ref"]) == 0
+    assert main(["storage", "copy", postgres_url, back_url]) == 0
+    original = sweeps.results("ref", storage_url=url)
+    for copy_url in (postgres_url, back_url):
+        copy = sweeps.results("ref", storage_url=copy_url)
+        assert copy.cells.equals(original.cells) and copy.baseline == original.baseline
+        assert_same_trials(storage.load_study(storage.open_storage(copy_url), "ref").get_trials(),
+                           storage.load_study(storage.open_storage(url), "ref").get_trials())
+        assert sweeps.status("ref", storage_url=copy_url).runs == sweeps.status("ref", storage_url=url).runs
