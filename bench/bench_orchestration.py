@@ -47,12 +47,13 @@ def _quiet():
             os.close(saved)
 
 
-def measure(options: dict[str, int], trials: int, workers: int, folder: Path) -> dict[str, float]:
+def measure(options: dict[str, int], trials: int, workers: int, folder: Path, url: str | None = None) -> dict[str, float]:
+    """Per-trial times (module docstring) of the PI study on storage `url` (default: SQLite in `folder`)."""
     definition = {"benchmark": "grid", "method": "pi", "trials": trials, "workers": workers, "search": SEARCH,
                   "objective": {"options": options}}
     path = folder / f"bench_{options['episodes']}_{options['episode_steps']}.yaml"
     path.write_text(yaml.safe_dump(definition))
-    url = f"sqlite:///{folder / 'bench.db'}"
+    url = url or f"sqlite:///{folder / 'bench.db'}"
     start = pd.Timestamp.now()
     with _quiet():
         studies.launch(path, storage_url=url)

@@ -31,8 +31,9 @@ SMALL_NETS = {"critic_layers": 2, "critic_neurons": 64}   # studies/runs/small_g
 ATEN = torch.ops.aten
 
 
-def paired_training_chunks(steps: int, chunk: int) -> dict[str, list[float]]:
-    """CPU seconds per `chunk` env steps of SEC-DDPG and DDPG training, measured in alternation.
+def paired_training_chunks(steps: int, chunk: int, nets: dict | None = None) -> dict[str, list[float]]:
+    """CPU seconds per `chunk` env steps of SEC-DDPG and DDPG training with networks `nets`
+    (schema fields; default SMALL_NETS, {} for the paper's), measured in alternation.
 
     The two agents train side by side in one process, chunk after chunk (the order swapped every
     time), so a slow spell of the shared machine hits both alike; each chunk is train()'s loop
@@ -40,7 +41,7 @@ def paired_training_chunks(steps: int, chunk: int) -> dict[str, list[float]]:
     """
     models, callbacks = {}, {}
     for method in ("sec-ddpg", "ddpg"):
-        config = schema.validate(SMALL_NETS, method)
+        config = schema.validate(SMALL_NETS if nets is None else nets, method)
         env = DivergenceGuard(agents.make_training_env("grid", config, method, total_steps=steps))
         models[method] = agents.build_model(config, env, algo="ddpg", seed=0, total_steps=steps)
         sec = find_sec_wrapper(env)

@@ -29,6 +29,8 @@ def register(subparsers) -> None:
     launch.add_argument("--workers", type=int, help="worker processes (default: the file's)")
     launch.add_argument("--enqueue-paper", action="store_true",
                         help="run the paper's best configuration (pi: the authors' gains) as the first trial")
+    launch.add_argument("--create-only", action="store_true",
+                        help="create the study and run nothing (`study worker` processes or `resume` do)")
     launch.set_defaults(func=run_launch)
 
     resume = commands.add_parser("resume", help="continue a study (after a kill, or with a larger --trials)",
@@ -139,7 +141,8 @@ def run_launch(args: argparse.Namespace) -> int:
     return _run_study(lambda: studies.launch(args.definition, name=name, storage_url=args.storage,
                                              trials=args.trials, workers=args.workers,
                                              enqueue_paper=args.enqueue_paper, executor=args.executor,
-                                             scheduler=args.scheduler), name, args.storage)
+                                             scheduler=args.scheduler, create_only=args.create_only),
+                      name, args.storage)
 
 
 def run_resume(args: argparse.Namespace) -> int:

@@ -175,3 +175,18 @@ def test_storage_copy_of_a_sweep_to_postgres_and_back_keeps_every_cell(reference
         assert_same_trials(storage.load_study(storage.open_storage(copy_url), "ref").get_trials(),
                            storage.load_study(storage.open_storage(url), "ref").get_trials())
         assert sweeps.status("ref", storage_url=copy_url).runs == sweeps.status("ref", storage_url=url).runs
+
+
+def test_study_workers_started_on_a_created_study_run_it_to_its_budget(tmp_path):
+    url = f"sqlite:///{tmp_path / 'w.db'}"
+    assert main(["study", "launch", str(pi_study(tmp_path / "pi.yaml", trials=6)), "--name", "pi", "--create-only",
+                 "--storage", url]) == 0
+    assert storage.load_study(storage.open_storage(url), "pi").get_trials() == []
+    workers = [cli(tmp_path, "study", "worker", "pi", "--index", str(i), "--storage", url) for i in (0, 1)]
+    for worker in workers:
+        _, err = worker.communicate(timeout=300)
+        assert worker.returncode == 0, err
+    trials = storage.load_study(storage.open_storage(url), "pi").get_trials()
+    assert [t.state for t in trials].count(TrialState.COMPLETE) == 6
+    assert not [t for t in trials if t.state in (TrialState.RUNNING, TrialState.WAITING)]
+    assert {t.user_attrs["pid"] for t in trials} == {w.pid for w in workers}

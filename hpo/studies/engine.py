@@ -99,8 +99,9 @@ def _given(trials: int | None, workers: int | None) -> dict[str, int]:
 
 def launch(path: str | Path, *, name: str | None = None, storage_url: str | None = None,
            trials: int | None = None, workers: int | None = None, enqueue_paper: bool = False,
-           executor: str = "local", scheduler: str | None = None):
-    """Create the study of definition file `path` (name: the file's stem) and run it to its budget."""
+           executor: str = "local", scheduler: str | None = None, create_only: bool = False):
+    """Create the study of definition file `path` (name: the file's stem) and run it to its budget
+    (`create_only`: only create it; worker commands or `resume` run it)."""
     from hpo.studies.results import status
 
     overrides = _given(trials, workers)
@@ -117,7 +118,8 @@ def launch(path: str | Path, *, name: str | None = None, storage_url: str | None
     store_definition(study, definition, str(Path(path).resolve()), overrides)
     if params is not None:
         study.enqueue_trial(params, user_attrs={"source": "paper"})
-    run(url, name, executor=executor, scheduler=scheduler)
+    if not create_only:
+        run(url, name, executor=executor, scheduler=scheduler)
     return status(name, storage_url=url)
 
 
