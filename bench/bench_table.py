@@ -46,6 +46,7 @@ def sweep_cells_per_hour(seeds: int, steps: int, workers: int, executor: str, fo
     """Cells per hour of a sweep of 2 methods x `seeds` tiny cells (wall time of `sweep run`)."""
     from hpo import sweeps
 
+    folder.mkdir(parents=True, exist_ok=True)
     run_file = folder / "tiny.yaml"
     run_file.write_text(yaml.safe_dump({"benchmark": "grid", "method": "sec-ddpg", "steps": steps,
                                         "config": TINY_CELL}))
@@ -61,6 +62,7 @@ def sweep_cells_per_hour(seeds: int, steps: int, workers: int, executor: str, fo
 def study_overhead_ms(trials: int, folder: Path, url: str | None) -> float:
     """Engine time per trial (in-trial storage + between trials) of the near-empty PI study."""
     options = next(iter(bench_orchestration.CASES.values()))
+    folder.mkdir(parents=True, exist_ok=True)
     with bench_orchestration._quiet():
         r = bench_orchestration.measure(options, trials, 2, folder, url)
     return (r["in_trial_s"] + r["between_s"]) * 1e3
@@ -119,12 +121,9 @@ def main(argv: list[str] | None = None) -> None:
                     f"({2 * n['sweep_seeds']} cells of {n['sweep_steps']} steps)", cells, "cells/h")
         url, server = postgres_url(args.postgres)
         try:
-            for storage_name, storage_url in (("SQLite", None), ("PostgreSQL", url)):
-                if storage_name == "SQLite" or storage_url:
-                    place = Path(folder) / storage_name
-                    place.mkdir()
-                    row(f"study engine overhead per trial, {storage_name}, 2 workers",
-                        study_overhead_ms(n["study_trials"], place, storage_url), "ms", ".1f")
+            for storage_name, storage_url in {"SQLite": None, **({"PostgreSQL": url} if url else {})}.items():
+                row(f"study engine overhead per trial, {storage_name}, 2 workers",
+                    study_overhead_ms(n["study_trials"], Path(folder) / storage_name, storage_url), "ms", ".1f")
         finally:
             if server is not None:
                 server.stop()
