@@ -184,6 +184,16 @@ def _enable_wal(path: Path) -> None:
 def _sqlite_pragmas(connection: sqlite3.Connection, record) -> None:
     # the busy timeout comes with the connect args; this setting is per connection
     connection.execute("PRAGMA synchronous = NORMAL")
+    # sqlite3 itself would BEGIN only at the first write, so a read-check-write such as optuna's
+    # WAITING -> RUNNING (ask) read outside the transaction and two workers took the same
+    # queued trial; _begin starts the transaction before the read instead (SQLAlchemy's recipe)
+    connection.isolation_level = None
+
+
+def _begin(connection) -> None:
+    # a deferred BEGIN: a writer whose snapshot another one has changed gets 'database is locked'
+    # at its write, and the retry re-reads
+    connection.exec_driver_sql("BEGIN")
 
 
 def _connect_read_only(path: Path) -> sqlite3.Connection:
@@ -242,6 +252,7 @@ def open_storage(url: str | None = None, *, create: bool = False, heartbeat_s: i
     if path is not None and not read_only:
         # optuna made the engine: attach the pragmas, then drop the connections it opened without them
         sqlalchemy.event.listen(opened.engine, "connect", _sqlite_pragmas)
+        sqlalchemy.event.listen(opened.engine, "begin", _begin)
         opened.engine.dispose()
     return opened
 

@@ -4,8 +4,9 @@
 `target(Worker)` and waits for all of them. `run_trials` is the loop such a target runs over the
 trials of an Optuna study: it takes waiting trials (retries, enqueued ones) first, new ones while
 the budget of finished trials allows, records who runs each trial (hpo.lease.Holder) and its seed,
-and reaps stale trials before each one. The storage URL is all a worker needs, so a distributed
-executor can run the same target on other machines.
+and reaps stale trials before each one. The storage URL is all a worker needs, so the same target
+runs on other machines (`study worker`, `sweep worker`); a Worker with `remote` set runs the loop
+here and each objective elsewhere (the dask executor, hpo.dask_executor).
 
 Signals: the first SIGTERM or SIGINT ends the current trial as failed (re-queued with the same
 parameters) and the worker exits cleanly; outside a trial it only stops the loop.

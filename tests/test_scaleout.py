@@ -190,3 +190,34 @@ def test_study_workers_started_on_a_created_study_run_it_to_its_budget(tmp_path)
     assert [t.state for t in trials].count(TrialState.COMPLETE) == 6
     assert not [t for t in trials if t.state in (TrialState.RUNNING, TrialState.WAITING)]
     assert {t.user_attrs["pid"] for t in trials} == {w.pid for w in workers}
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def any_url(request, tmp_path):
+    if request.param == "postgres":
+        return request.getfixturevalue("postgres_url")
+    return f"sqlite:///{tmp_path / 'q.db'}"
+
+
+def test_two_workers_never_take_the_same_queued_trial(any_url):
+    """optuna's ask (WAITING -> RUNNING) is a read-check-write: it must run in one transaction."""
+    import threading
+    import collections
+
+    study = storage.create_study(storage.open_storage(any_url, create=True), "q")
+    for i in range(120):
+        study.enqueue_trial({}, user_attrs={"i": i})
+    takers = collections.defaultdict(list)
+
+    def take(worker: int) -> None:
+        mine = storage.load_study(storage.open_storage(any_url), "q")
+        for _ in range(60):
+            takers[mine.ask().number].append(worker)
+
+    threads = [threading.Thread(target=take, args=(k,)) for k in range(2)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert {number: who for number, who in takers.items() if len(who) > 1} == {}
+    assert sorted(takers) == list(range(120))
