@@ -191,9 +191,10 @@ def _sqlite_pragmas(connection: sqlite3.Connection, record) -> None:
 
 
 def _begin(connection) -> None:
-    # a deferred BEGIN: a writer whose snapshot another one has changed gets 'database is locked'
-    # at its write, and the retry re-reads
-    connection.exec_driver_sql("BEGIN")
+    # IMMEDIATE: the write lock is taken (waiting up to the busy timeout) before the read. A deferred
+    # BEGIN fails at once at the write where another writer changed the snapshot, and optuna's
+    # cached storage writes through private methods that the retry above does not wrap
+    connection.exec_driver_sql("BEGIN IMMEDIATE")
 
 
 def _connect_read_only(path: Path) -> sqlite3.Connection:
