@@ -39,6 +39,7 @@ log = logging.getLogger(__name__)
 # Queues are polled (get(batch=True) returns at once): a blocking get with a timeout makes the
 # scheduler log a traceback at every timeout
 POLL_S = 0.02
+IDLE_POLL_S = 0.2            # the driver's longest wait between polls while no call arrives
 ATTRIBUTES = ("user_attrs", "params", "distributions", "system_attrs", "datetime_start")
 WORKER_ATTRS = ("dask_worker", "dask_host", "dask_pid")    # user attrs: where the objective ran last
 
@@ -106,6 +107,7 @@ class DaskObjective:
         channel = f"sec-hpo-{uuid.uuid4().hex}"
         requests, cancelled = Queue(f"{channel}-requests", client=self.client), Event(f"{channel}-cancelled",
                                                                                        client=self.client)
+        idle = POLL_S
         future = self.client.submit(_run_objective, objective, channel, trial.number, pure=False,
                                     key=f"trial-{trial.number}-{channel}")
         try:
@@ -126,8 +128,9 @@ class DaskObjective:
                     Queue(f"{channel}-{attempt}", client=self.client).put(reply)
                 if done:
                     break
-                if not calls:
-                    time.sleep(POLL_S)
+                # back off while the objective computes: each poll is a message to the scheduler
+                idle = POLL_S if calls else min(2 * idle, IDLE_POLL_S)
+                time.sleep(idle)
             try:
                 return future.result()
             except KilledWorker as exc:
