@@ -70,6 +70,7 @@ class TestResult:
     mean_reward_noise_free: float       # the same metric on the true signals: the control error
     rms_error: float                    # RMS true tracking error y* - y [V or A], scored steps, all axes
     offset: dict[str, float]            # per axis: mean over blocks of |mean true error| [V or A]
+    steps: int = 0                      # env steps the test case ran (all episodes)
     window_rewards: dict[str, float] = field(default_factory=dict)
     trace: pd.DataFrame | None = None
 
@@ -139,6 +140,7 @@ class TestCase:
             mean_reward_noise_free=float(np.mean([self.metric(r) for r in noise_free])),
             rms_error=rms_error,
             offset=offset,
+            steps=sum(len(r) for r in rewards),
             window_rewards=windows,
             trace=pd.DataFrame(rows) if trace else None,
         )

@@ -250,13 +250,14 @@ def study_names(storage: BaseStorage) -> list[str]:
     return optuna.get_all_study_names(storage)
 
 
-def create_study(storage: BaseStorage, name: str) -> optuna.Study:
-    """A new study maximising the mean reward; refuses a name that exists."""
+def create_study(storage: BaseStorage, name: str, directions: Sequence[str] = ("maximize",)) -> optuna.Study:
+    """A new study with one direction per objective (default: maximise the mean reward); refuses a
+    name that exists."""
     if name in study_names(storage):
         raise InputError(f"study {name!r} already exists in {_where(storage)}; continue it with "
                          f"`sec-hpo study resume {name}` or pick another --name")
     try:
-        return optuna.create_study(storage=storage, study_name=name, direction="maximize")
+        return optuna.create_study(storage=storage, study_name=name, directions=list(directions))
     except optuna.exceptions.DuplicatedStudyError:
         # another process created it between the check above and here
         raise InputError(f"study {name!r} already exists in {_where(storage)} (created by another process "

@@ -29,7 +29,8 @@ from optuna.trial import FrozenTrial, TrialState
 from envs.errors import InputError
 from hpo import lease, schema, storage
 from hpo.studies.definition import MAX_SEED, StudyDefinition, describe_changes, fingerprint, fingerprint_parts
-from hpo.studies.engine import open_study, run as run_study, store_definition
+from hpo.studies.engine import SEED_POOL_ATTR, open_study, run as run_study, store_definition
+from hpo.studies.results import ranked_trials
 from hpo.studies.sweep_problem import SweepConfig, SweepProblem
 
 DEFAULT_ROOT = Path("runs") / "sweeps"
@@ -101,15 +102,18 @@ def _from_study(text: str, methods: list[str], storage_url: str | None) -> Confi
     problem = definition.problem
     if not isinstance(problem, AgentProblem):
         raise InputError(f"--config study:{name}: a {definition.method} study has no agent configuration to sweep")
-    complete = sorted(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)), key=lambda t: -t.value)
+    complete = ranked_trials(study, definition)
     if not complete:
         raise InputError(f"--config study:{name}: the study has no complete trial yet")
     chosen = complete[:k or 1]
     configs = tuple(SweepConfig(f"trial{t.number}", {m: _for_method(problem.config_of(t), m, problem.algo)
                                                      for m in methods or [problem.method]},
-                                t.value, t.number) for t in chosen)
-    tuning = sorted({int(s) for t in study.get_trials(deepcopy=False)
-                     for s in t.user_attrs.get("seeds", [t.user_attrs["seed"]] if "seed" in t.user_attrs else [])})
+                                t.values[0], t.number) for t in chosen)
+    # the seeds the trials used and the whole pool they drew from (a resumed study draws more)
+    used = {int(s) for t in study.get_trials(deepcopy=False)
+            for s in t.user_attrs.get("seeds", [t.user_attrs["seed"]] if "seed" in t.user_attrs else [])}
+    pool = study.user_attrs.get(SEED_POOL_ATTR)
+    tuning = sorted(used | (set(range(pool["low"], pool["high"] + 1)) if pool else set()))
     return ConfigSource(configs, definition.benchmark, problem.budget_steps, problem.algo, (problem.method,), tuple(tuning))
 
 

@@ -269,7 +269,7 @@ def run_trial(study: optuna.Study, trial: optuna.Trial, objective: Callable[[opt
         trial.set_user_attr(key, value)
     if "seed" not in trial.user_attrs:
         trial.set_user_attr("seed", trial_seed(trial.number))
-    start = time.perf_counter()
+    start = (time.perf_counter(), time.process_time())
     with lease.heartbeat(study, trial, policy.heartbeat_s):
         try:
             with signals.interruptible():
@@ -293,16 +293,18 @@ def run_trial(study: optuna.Study, trial: optuna.Trial, objective: Callable[[opt
             _finish(study, trial, start, TrialState.COMPLETE, value=value)
 
 
-def _finish(study: optuna.Study, trial: optuna.Trial, start: float, state: TrialState, value: float | None = None,
-            **attrs: str) -> optuna.trial.FrozenTrial:
-    seconds = time.perf_counter() - start
-    for key, text in {**attrs, "objective_s": seconds}.items():
+def _finish(study: optuna.Study, trial: optuna.Trial, start: tuple[float, float], state: TrialState,
+            value: float | list[float] | None = None, **attrs: str) -> optuna.trial.FrozenTrial:
+    """Tell the outcome, with the wall and CPU seconds of the objective (cpu_s: this process's
+    time.process_time, which includes the training the objective ran in-process)."""
+    seconds = time.perf_counter() - start[0]
+    for key, text in {**attrs, "objective_s": seconds, "cpu_s": time.process_time() - start[1]}.items():
         trial.set_user_attr(key, text)
     if state == TrialState.COMPLETE:
         frozen = study.tell(trial, value, skip_if_finished=True)      # a NaN value makes it FAIL
     else:
         frozen = study.tell(trial, state=state, skip_if_finished=True)
-    detail = f"value {frozen.value:.6g}" if frozen.state == TrialState.COMPLETE else \
+    detail = f"values {', '.join(f'{v:.6g}' for v in frozen.values)}" if frozen.state == TrialState.COMPLETE else \
         frozen.user_attrs.get("diverged") or next(iter(attrs.values()), "")
     log.info("trial %d %s %s (%.2f s)", trial.number, frozen.state.name, detail, seconds)
     return frozen

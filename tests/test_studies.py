@@ -184,7 +184,8 @@ def test_a_new_trial_beyond_the_budget_is_given_back_unrun(tmp_path, monkeypatch
     assert ran == [0, 1]
     answers = iter([True])
     real = workers.wants_work
-    monkeypatch.setattr(workers, "wants_work", lambda study, budget: next(answers, None) or real(study, budget))
+    monkeypatch.setattr(workers, "wants_work",
+                        lambda study, budget, **kw: next(answers, None) or real(study, budget, **kw))
     workers.run_trials(workers.Worker(0, 0), study, objective, **run)
     assert ran == [0, 1]
     extra = study.get_trials()[2]

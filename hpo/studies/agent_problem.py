@@ -4,17 +4,17 @@ from __future__ import annotations
 
 import functools
 import math
-import statistics
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-import numpy as np
 import optuna
 
 from envs.errors import InputError
+from envs.testcases import TestResult
 from hpo import schema
-from hpo.studies.parse import check_keys, count, mapping
-from hpo.studies.problems import Problem, diverged, make_test_case
+from hpo.studies.parse import count, mapping
+from hpo.studies.objectives import Spend, score_seeds
+from hpo.studies.problems import Problem, make_test_case
 
 
 @dataclass(frozen=True)
@@ -113,54 +113,47 @@ def _invert(param: schema.DerivedParam, target: float, base: float) -> float:
     return high
 
 
-def trial_seeds(seed: int, count: int) -> list[int]:
-    """The training seeds of a trial: its seed, then independent ones derived from it."""
-    if count == 1:
-        return [int(seed)]
-    return [int(s) for s in np.random.SeedSequence(int(seed)).generate_state(count) % 2 ** 31]
-
-
-def aggregate(values: list[float], how: str) -> float:
-    return float(statistics.median(values) if how == "median" else statistics.fmean(values))
-
-
 class AgentObjective:
-    """Train `seeds_per_trial` agents with the trial's config and score them on the test case.
+    """Train one agent per seed of the trial with the trial's config and score it on the test case
+    (hpo.studies.objectives.score_seeds).
 
-    Seed k's evaluation at training step s is reported at step k * budget_steps + s, so every
-    trial's intermediate values line up for the pruner.
+    With a learning-curve pruner (or none), seed k's evaluation at training step s is reported at
+    step k * budget_steps + s, so every trial's intermediate values line up for the pruner; with a
+    seed-axis pruner only the final score of each seed is reported (at the seed's index).
     """
 
     def __init__(self, definition):
         self.definition, self.problem = definition, definition.problem
         objective = definition.objective
         self.test_case = make_test_case(definition.benchmark, objective.test_case, objective.options)
+        self._baseline: TestResult | None = None
 
-    def __call__(self, trial: optuna.Trial) -> float:
+    def __call__(self, trial: optuna.Trial) -> float | list[float]:
         from hpo import training
 
         d, p = self.definition, self.problem
         config = schema.suggest(trial, p.method, searched=p.searched, fixed=p.fixed, algo=p.algo)
         spec = schema.RunSpec(d.benchmark, p.method, p.algo, p.budget_steps, config)
-        seeds = trial_seeds(trial.user_attrs["seed"], d.objective.seeds_per_trial)
-        trial.set_user_attr("seeds", seeds)
-        values, noise_free = [], []
-        for k, seed in enumerate(seeds):
-            report = functools.partial(self._report, trial, spec, offset=k * p.budget_steps)
-            try:
-                result = training.train(spec, seed=seed, progress=False, eval_callback=report,
-                                        eval_every=p.report_every)
-                score = self._score(result.model, spec)
-            except FloatingPointError as exc:
-                return diverged(trial, f"seed {seed}: {exc}", d.objective.on_diverged)
-            trial.report(score.mean_reward, k * p.budget_steps + p.budget_steps)
-            values.append(score.mean_reward)
-            noise_free.append(score.mean_reward_noise_free)
-        trial.set_user_attr("seed_values", values)
-        trial.set_user_attr("mean_reward_noise_free", aggregate(noise_free, d.objective.aggregate))
-        return aggregate(values, d.objective.aggregate)
+        spend = Spend()
+        curve = d.pruner.axis != "seeds" and len(d.objectives) == 1
 
-    def _score(self, model, spec: schema.RunSpec):
+        def run_seed(k: int, seed: int) -> TestResult:
+            report = functools.partial(self._report, trial, spec, spend, offset=k * p.budget_steps) if curve else None
+            result = training.train(spec, seed=seed, progress=False, eval_callback=report,
+                                    eval_every=p.report_every if curve else None)
+            spend.train_steps = (k + 1) * p.budget_steps
+            return self._score(result.model, spec)
+
+        return score_seeds(trial, d, d.seeds_of(trial.user_attrs["seed"]), run_seed, self.baseline, spend)
+
+    def baseline(self, seed: int) -> TestResult:
+        """The baseline PI on the (seed-independent) objective test case, run once per process."""
+        if self._baseline is None:
+            from envs.registry import get_benchmark
+            self._baseline = self.test_case.run(get_benchmark(self.definition.benchmark).baseline())
+        return self._baseline
+
+    def _score(self, model, spec: schema.RunSpec) -> TestResult:
         from hpo.evaluation import evaluate_model
 
         result = evaluate_model(model, spec, self.test_case)
@@ -168,8 +161,11 @@ class AgentObjective:
             raise FloatingPointError(f"non-finite mean reward {result.mean_reward}")
         return result
 
-    def _report(self, trial: optuna.Trial, spec: schema.RunSpec, model, step: int, *, offset: int) -> None:
-        value = self._score(model, spec).mean_reward
-        trial.report(value, offset + step)
+    def _report(self, trial: optuna.Trial, spec: schema.RunSpec, spend: Spend, model, step: int, *,
+                offset: int) -> None:
+        result = self._score(model, spec)
+        spend.train_steps, spend.eval_steps = offset + step, spend.eval_steps + result.steps
+        metric = self.definition.objective.metric
+        trial.report(getattr(result, metric), offset + step)
         if trial.should_prune():
-            raise optuna.TrialPruned(f"value {value:.5g} at step {step}")
+            raise optuna.TrialPruned(f"{metric} {getattr(result, metric):.5g} at step {step}")

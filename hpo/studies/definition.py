@@ -7,23 +7,58 @@ A study definition file (every key but benchmark, method and, for agents, budget
     algo: ddpg               # agents: ddpg | td3 | sac
     budget_steps: 500000     # agents: training steps per trial (the schema's budget N)
     evaluations: 5           # agents: evaluations per seed, the last at the end of training;
-                             #   the earlier ones are the intermediate values pruners see
+                             #   the earlier ones are the intermediate values learning-curve pruners see
     trials: 100              # the budget: finished (COMPLETE or PRUNED) trials to reach
     workers: 2               # worker processes
     seed: 0                  # sampler and trial seeds derive from it
     search: all              # agents: all (the paper's table, hpo.schema) or a list of fields;
                              # pi: {gain: {low: .., high: .., log: false}} per searched gain
     fixed: {}                # fields held at a value (schema fields / the baseline's gain fields)
-    sampler: {name: tpe, startup_trials: 10}          # tpe | random | cmaes | gp
-    pruner: {name: none}     # none | median (startup_trials, warmup_evaluations)
-                             #   | successive_halving (min_evaluations, reduction_factor)
-    objective:
+    sampler: {name: tpe, startup_trials: 10}          # tpe | random | cmaes | gp (cmaes: one objective)
+    pruner: {name: none}     # one pruner, on one axis (`axis`, default the pruner's own):
+                             #   median (startup_trials, warmup_evaluations) | successive_halving
+                             #   (min_evaluations, reduction_factor): axis training_steps, the learning
+                             #   curve of each seed (agents);
+                             #   wilcoxon (p_threshold: 0.1, n_startup_steps: 2): axis seeds, optuna's
+                             #   WilcoxonPruner: a trial reports each seed's metric at step = seed index
+                             #   and stops drawing seeds once it is significantly worse than the best
+                             #   trial on the same seed indices (seeds_per_trial > 1).
+                             # Pruning both axes at once is refused: a pruner sees one step axis.
+                             # Multi-objective studies take no pruner (optuna reports one value).
+    objective:               # one mapping, or a list of them for a multi-objective study
       test_case: hpo         # a test case of the benchmark, SPEC section 5
       options: {}            # its options, e.g. {episodes: 10, episode_steps: 1000}
-      seeds_per_trial: 1     # agents: seeds trained per trial, aggregated
-      aggregate: mean        # mean | median over the seeds
+      seeds_per_trial: 1     # seeds per trial; each seed's metrics are stored on the trial
+      seed_pool: 1000000-1000999   # the tuning seeds, recorded in the study (user attr seed_pool)
+                             #   so sweeps refuse them; default 10^6 + 1000 * (seed mod 10^6), 1000 seeds
+      metric: mean_reward    # mean_reward | mean_reward_noise_free (maximised) | rms_error
+                             #   (minimised: RMS of the true tracking error in V or A, TestResult)
+      aggregate: mean        # over the seeds: mean | median | iqm (scipy.stats.trim_mean(v, 0.25))
+                             #   | quantile (`quantile: 0.25`: that fraction of the seeds is worse, in
+                             #   the metric's direction) | median_failures (the median with every
+                             #   failed seed counted as worst: -inf / +inf) | failure_rate (minimised)
+      failure: {baseline_factor: 2.0}   # a seed fails when its metric (the first objective's) is worse than the factor
+                             #   times the baseline PI's (authors' gains) on the same test-case run
+                             #   (`threshold: x`: worse than x); the failure rate is stored on
+                             #   every trial. Needed by median_failures and failure_rate.
       on_diverged: prune     # prune | fail: what a NaN/inf run becomes (reason: user attr "diverged")
+    select: {objective: 0}   # multi-objective (required there): which Pareto trial `best` writes
+                             #   and sweeps rank first: the best on objective i, or
+                             #   {weights: [w0, w1, ..]}: the largest sum of w_i * v_i with v_i
+                             #   negated for minimised objectives (w_i >= 0)
     lease: {heartbeat_s: 10, grace_s: 60, max_retries: 3}     # hpo.lease
+
+Seeds: each trial draws its `seeds_per_trial` seeds (distinct) from the pool. An agent trial draws
+them with its own seed (every trial trains on other seeds); a pi trial runs the objective test case
+once per seed, its episodes re-seeded from the seed (hpo.studies.objectives.reseeded: new loads,
+initial states and noise), and every pi trial uses the pool's first seeds, so trials are compared
+on the same noise (common random numbers; the Wilcoxon test pairs them exactly).
+
+A multi-objective study lists its objectives under `objective`: every entry scores the same
+test-case runs, so test_case, options, seeds_per_trial, seed_pool, failure and on_diverged are the
+first entry's (a later entry may repeat them, not change them); each entry has its own metric,
+aggregate and quantile. Directions follow: maximised for the rewards, minimised for rms_error and
+failure_rate.
 
 What depends on the method (the keys it owns, its search space, how a trial runs) is the
 study's problem (hpo.studies.problems); this module holds what every study shares.
@@ -37,6 +72,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import optuna
 
 from envs.errors import InputError
@@ -46,8 +82,14 @@ from hpo.studies.parse import check_keys, count, mapping
 
 SAMPLERS = ("tpe", "random", "cmaes", "gp")
 PRUNER_OPTIONS = {"none": (), "median": ("startup_trials", "warmup_evaluations"),
-                  "successive_halving": ("min_evaluations", "reduction_factor")}
+                  "successive_halving": ("min_evaluations", "reduction_factor"),
+                  "wilcoxon": ("p_threshold", "n_startup_steps")}
+PRUNER_AXES = {"none": None, "median": "training_steps", "successive_halving": "training_steps", "wilcoxon": "seeds"}
+METRICS = {"mean_reward": "maximize", "mean_reward_noise_free": "maximize", "rms_error": "minimize"}
+AGGREGATES = ("mean", "median", "iqm", "quantile", "median_failures", "failure_rate")
+FAILURE_AGGREGATES = ("median_failures", "failure_rate")
 MAX_SEED = 2**32 - 1         # numpy's seed range; trial seeds wrap around inside it
+MAX_POOL = 100_000           # seeds in a pool (sweeps check each of theirs against it)
 MAX_TRIALS = 10_000_000
 MAX_WORKERS = 4096
 
@@ -65,6 +107,46 @@ class PrunerSpec:
     warmup_evaluations: int = 1     # median: evaluations of a trial before it can be pruned
     min_evaluations: int = 1        # successive halving: evaluations of the first rung
     reduction_factor: int = 3       # successive halving: 1/reduction_factor of the trials go on
+    p_threshold: float = 0.1        # wilcoxon: prune when the one-sided p-value is below it
+    n_startup_steps: int = 2        # wilcoxon: seeds of a trial before it can be pruned
+    axis: str | None = None         # what the pruner's steps count (PRUNER_AXES; set by the parser)
+
+
+@dataclass(frozen=True)
+class SeedPool:
+    """The tuning seeds low..high (inclusive)."""
+
+    low: int
+    high: int
+
+    @classmethod
+    def default(cls, study_seed: int) -> SeedPool:
+        # far above the small seeds people give sweeps (e.g. 100-131), so those stay test seeds
+        low = 1_000_000 + 1000 * (study_seed % 1_000_000)
+        return cls(low, low + 999)
+
+    @property
+    def size(self) -> int:
+        return self.high - self.low + 1
+
+    def text(self) -> str:
+        return f"{self.low}-{self.high}"
+
+    def draw(self, count: int, seed: int | None) -> list[int]:
+        """`count` distinct seeds of the pool: drawn with `seed`, or (None) its first ones."""
+        if seed is None:
+            return list(range(self.low, self.low + count))
+        picks = np.random.default_rng(seed).choice(self.size, size=count, replace=False)
+        return [self.low + int(k) for k in picks]
+
+
+@dataclass(frozen=True)
+class FailureSpec:
+    """A seed fails when its metric is worse than `threshold`, or than `baseline_factor` times the
+    baseline PI's metric on the same test-case run."""
+
+    baseline_factor: float | None = None
+    threshold: float | None = None
 
 
 @dataclass(frozen=True)
@@ -72,8 +154,35 @@ class ObjectiveSpec:
     test_case: str = "hpo"
     options: dict[str, Any] = field(default_factory=dict)
     seeds_per_trial: int = 1
+    seed_pool: SeedPool | None = None      # None only before the parser fills in the study's default
+    metric: str = "mean_reward"
     aggregate: str = "mean"
+    quantile: float = 0.25                 # aggregate quantile: the fraction of seeds worse than it
+    failure: FailureSpec | None = None
     on_diverged: str = "prune"
+
+    @property
+    def direction(self) -> str:
+        return "minimize" if self.aggregate == "failure_rate" else METRICS[self.metric]
+
+
+# keys every entry of a multi-objective study shares: they decide the test-case runs of a trial
+TRIAL_KEYS = ("test_case", "options", "seeds_per_trial", "seed_pool", "failure", "on_diverged")
+
+
+@dataclass(frozen=True)
+class SelectSpec:
+    """Which Pareto trial of a multi-objective study counts as best: the best on `objective`, or
+    the largest weighted sum (`weights`, minimised objectives negated)."""
+
+    objective: int | None = 0
+    weights: tuple[float, ...] | None = None
+
+    def score(self, values: list[float], directions: tuple[str, ...]) -> float:
+        signed = [v if d == "maximize" else -v for v, d in zip(values, directions)]
+        if self.weights is None:
+            return signed[self.objective]
+        return float(sum(w * v for w, v in zip(self.weights, signed)))
 
 
 @dataclass(frozen=True)
@@ -86,8 +195,18 @@ class StudyDefinition:
     seed: int = 0
     sampler: SamplerSpec = SamplerSpec()
     pruner: PrunerSpec = PrunerSpec()
-    objective: ObjectiveSpec = ObjectiveSpec()
+    objectives: tuple[ObjectiveSpec, ...] = (ObjectiveSpec(),)
+    select: SelectSpec | None = None
     lease: lease.LeasePolicy = lease.LeasePolicy()
+
+    @property
+    def objective(self) -> ObjectiveSpec:
+        """The first objective: it holds the trial-level settings (TRIAL_KEYS) of every objective."""
+        return self.objectives[0]
+
+    @property
+    def directions(self) -> tuple[str, ...]:
+        return tuple(o.direction for o in self.objectives)
 
     @property
     def searched(self) -> list[str]:
@@ -97,6 +216,12 @@ class StudyDefinition:
         """The seed of trial `number`: the study's seed plus the number, inside numpy's range."""
         return (self.seed + number) % (MAX_SEED + 1)
 
+    def seeds_of(self, trial_seed: int) -> list[int]:
+        """The seeds a trial with seed `trial_seed` evaluates (module docstring, "Seeds")."""
+        objective = self.objective
+        return objective.seed_pool.draw(objective.seeds_per_trial,
+                                        None if self.problem.shared_seeds else trial_seed)
+
     def with_overrides(self, trials: int | None = None, workers: int | None = None) -> StudyDefinition:
         changes = {"trials": count("--trials", trials, 1, MAX_TRIALS) if trials is not None else self.trials,
                    "workers": count("--workers", workers, 1, MAX_WORKERS) if workers is not None else self.workers}
@@ -105,15 +230,32 @@ class StudyDefinition:
     def to_dict(self) -> dict[str, Any]:
         """The mapping `parse_definition` reads back (what the study stores)."""
         data: dict[str, Any] = {"benchmark": self.benchmark, "method": self.method, **self.problem.to_dict()}
-        for key in ("trials", "workers", "seed", "sampler", "pruner", "objective", "lease"):
+        for key in ("trials", "workers", "seed", "sampler", "pruner", "lease"):
             value = getattr(self, key)
             data[key] = dataclasses.asdict(value) if dataclasses.is_dataclass(value) else value
         options = PRUNER_OPTIONS[self.pruner.name]
-        data["pruner"] = {key: value for key, value in data["pruner"].items() if key == "name" or key in options}
+        data["pruner"] = {key: value for key, value in data["pruner"].items()
+                          if key in ("name", "axis") or key in options}
+        entries = [_objective_dict(o) for o in self.objectives]
+        data["objective"] = entries[0] if len(entries) == 1 else entries
+        if self.select is not None:
+            data["select"] = {key: value for key, value in dataclasses.asdict(self.select).items() if value is not None}
         return data
 
 
-COMMON_KEYS = ["benchmark", "method", "trials", "workers", "seed", "sampler", "pruner", "objective", "lease"]
+def _objective_dict(objective: ObjectiveSpec) -> dict[str, Any]:
+    data = dataclasses.asdict(objective)
+    data["seed_pool"] = objective.seed_pool.text()
+    if objective.aggregate != "quantile":
+        del data["quantile"]
+    if objective.failure is None:
+        del data["failure"]
+    else:
+        data["failure"] = {key: value for key, value in data["failure"].items() if value is not None}
+    return data
+
+
+COMMON_KEYS = ["benchmark", "method", "trials", "workers", "seed", "sampler", "pruner", "objective", "select", "lease"]
 
 
 def load_definition(path: str | Path) -> StudyDefinition:
@@ -140,17 +282,22 @@ def parse_definition(data: Any) -> StudyDefinition:
     kind = problems.kind_of(method)
     check_keys(data, COMMON_KEYS[:2] + kind.KEYS + COMMON_KEYS[2:])
     problem = kind.parse(data, benchmark, method)
-    objective = _parse_objective(data.get("objective") or {}, benchmark)
-    problem.check_objective(objective)
+    seed = count("seed", data.get("seed", StudyDefinition.seed), 0, MAX_SEED)
+    objectives = _parse_objectives(data.get("objective") or {}, benchmark, seed)
+    for objective in objectives:
+        problem.check_objective(objective)
     pruner = _parse_pruner(data.get("pruner") or {})
+    _check_pruner(pruner, objectives)
     problem.check_pruner(pruner)
+    sampler = _parse_sampler(data.get("sampler") or {})
+    if sampler.name == "cmaes" and len(objectives) > 1:
+        raise InputError("sampler.name = cmaes optimises one objective; use tpe, random or gp")
     return StudyDefinition(
         benchmark=benchmark, method=method, problem=problem,
         trials=count("trials", data.get("trials", StudyDefinition.trials), 1, MAX_TRIALS),
         workers=count("workers", data.get("workers", StudyDefinition.workers), 1, MAX_WORKERS),
-        seed=count("seed", data.get("seed", StudyDefinition.seed), 0, MAX_SEED),
-        sampler=_parse_sampler(data.get("sampler") or {}),
-        pruner=pruner, objective=objective, lease=_parse_lease(data.get("lease") or {}))
+        seed=seed, sampler=sampler, pruner=pruner, objectives=objectives,
+        select=_parse_select(data.get("select"), len(objectives)), lease=_parse_lease(data.get("lease") or {}))
 
 
 def _parse_sampler(data: Any) -> SamplerSpec:
@@ -170,25 +317,140 @@ def _parse_pruner(data: Any) -> PrunerSpec:
     check_keys(data, PrunerSpec, "pruner.")
     name = schema.check_choice("pruner.name", data.get("name", PrunerSpec.name), tuple(PRUNER_OPTIONS))
     for key in data:
-        if key != "name" and key not in PRUNER_OPTIONS[name]:
+        if key not in ("name", "axis") and key not in PRUNER_OPTIONS[name]:
             raise InputError(f"pruner.{key}: not an option of pruner {name}"
                              + (f" (options: {', '.join(PRUNER_OPTIONS[name])})" if PRUNER_OPTIONS[name] else ""))
-    minimum = {"startup_trials": 0, "warmup_evaluations": 0, "min_evaluations": 1, "reduction_factor": 2}
-    options = {key: count(f"pruner.{key}", data[key], minimum[key]) for key in PRUNER_OPTIONS[name] if key in data}
-    return PrunerSpec(name, **options)
+    axis = PRUNER_AXES[name]
+    if data.get("axis", axis) != axis:
+        raise InputError(f"pruner.axis = {data['axis']!r}: pruner {name} prunes on "
+                         + (f"{axis}" if axis else "nothing") + "; one pruner prunes one axis "
+                         "(wilcoxon: seeds; median, successive_halving: training_steps)")
+    minimum = {"startup_trials": 0, "warmup_evaluations": 0, "min_evaluations": 1, "reduction_factor": 2,
+               "n_startup_steps": 1}
+    options = {key: count(f"pruner.{key}", data[key], minimum[key]) for key in PRUNER_OPTIONS[name]
+               if key in data and key != "p_threshold"}
+    if "p_threshold" in data:
+        options["p_threshold"] = _fraction("pruner.p_threshold", data["p_threshold"])
+    return PrunerSpec(name, **options, axis=axis)
 
 
-def _parse_objective(data: Any, benchmark: str) -> ObjectiveSpec:
-    data = mapping("objective", data)
-    check_keys(data, ObjectiveSpec, "objective.")
+def _check_pruner(pruner: PrunerSpec, objectives: tuple[ObjectiveSpec, ...]) -> None:
+    if pruner.name == "none":
+        return
+    if len(objectives) > 1:
+        raise InputError(f"pruner.name = {pruner.name}: a multi-objective study cannot prune (optuna's "
+                         "intermediate values are single-objective); use none")
+    objective = objectives[0]
+    if pruner.axis == "seeds" and objective.seeds_per_trial < 2:
+        raise InputError("pruner.name = wilcoxon prunes across seeds: needs objective.seeds_per_trial >= 2")
+    if objective.aggregate == "failure_rate":
+        raise InputError(f"pruner.name = {pruner.name} compares the metric, which a failure_rate objective "
+                         "does not optimise; use another aggregate, or pruner none")
+
+
+def _fraction(name: str, value: Any) -> float:
+    number = schema.parse_number(name, value)
+    if not 0 < number < 1:
+        raise InputError(f"{name} = {value!r} must be in (0, 1)")
+    return number
+
+
+def _parse_seed_pool(value: Any, study_seed: int) -> SeedPool:
+    if value is None:
+        return SeedPool.default(study_seed)
+    low, sep, high = str(value).partition("-")
+    try:
+        pool = SeedPool(int(low), int(high))
+    except ValueError:
+        raise InputError(f"objective.seed_pool = {value!r}: expected a range of seeds like 0-999") from None
+    if not sep or not 0 <= pool.low <= pool.high <= MAX_SEED or pool.size > MAX_POOL:
+        raise InputError(f"objective.seed_pool = {value!r}: expected low-high with 0 <= low <= high <= {MAX_SEED} "
+                         f"and at most {MAX_POOL} seeds")
+    return pool
+
+
+def _parse_failure(data: Any) -> FailureSpec | None:
+    if data is None:
+        return None
+    data = mapping("objective.failure", data)
+    check_keys(data, FailureSpec, "objective.failure.")
+    if len(data) != 1:
+        raise InputError("objective.failure: give exactly one of baseline_factor (worse than the baseline PI "
+                         "times it) or threshold (worse than it)")
+    if "baseline_factor" in data:
+        factor = schema.parse_number("objective.failure.baseline_factor", data["baseline_factor"])
+        if factor <= 0:
+            raise InputError(f"objective.failure.baseline_factor = {factor:g} must be > 0")
+        return FailureSpec(baseline_factor=factor)
+    return FailureSpec(threshold=schema.parse_number("objective.failure.threshold", data["threshold"]))
+
+
+def _parse_objectives(data: Any, benchmark: str, study_seed: int) -> tuple[ObjectiveSpec, ...]:
+    if not isinstance(data, list):
+        return (_parse_objective(data, benchmark, study_seed, "objective"),)
+    if not data:
+        raise InputError("objective: an empty list; give one objective or more")
+    first = mapping("objective[0]", data[0])
+    objectives = [_parse_objective(first, benchmark, study_seed, "objective[0]")]
+    for i, entry in enumerate(data[1:], start=1):
+        entry = mapping(f"objective[{i}]", entry)
+        for key in TRIAL_KEYS:
+            if key in entry and entry[key] != first.get(key):
+                raise InputError(f"objective[{i}].{key}: every objective scores the same runs of a trial; "
+                                 f"give {key} once, in objective[0]")
+        objectives.append(_parse_objective({**{k: first[k] for k in TRIAL_KEYS if k in first}, **entry},
+                                           benchmark, study_seed, f"objective[{i}]"))
+        if objectives[i].aggregate in FAILURE_AGGREGATES and objectives[i].metric != objectives[0].metric:
+            raise InputError(f"objective[{i}].aggregate = {objectives[i].aggregate}: failures are judged on "
+                             f"objective[0]'s metric ({objectives[0].metric}); use that metric here")
+    return tuple(objectives)
+
+
+def _parse_objective(data: Any, benchmark: str, study_seed: int, name: str) -> ObjectiveSpec:
+    data = mapping(name, data)
+    check_keys(data, ObjectiveSpec, f"{name}.")
+    aggregate = schema.check_choice(f"{name}.aggregate", data.get("aggregate", "mean"), AGGREGATES)
+    if "quantile" in data and aggregate != "quantile":
+        raise InputError(f"{name}.quantile: only used by aggregate quantile")
     spec = ObjectiveSpec(
         test_case=str(data.get("test_case", ObjectiveSpec.test_case)),
-        options=mapping("objective.options", data.get("options") or {}),
-        seeds_per_trial=count("objective.seeds_per_trial", data.get("seeds_per_trial", 1), 1, 1000),
-        aggregate=schema.check_choice("objective.aggregate", data.get("aggregate", "mean"), ("mean", "median")),
-        on_diverged=schema.check_choice("objective.on_diverged", data.get("on_diverged", "prune"), ("prune", "fail")))
+        options=mapping(f"{name}.options", data.get("options") or {}),
+        seeds_per_trial=count(f"{name}.seeds_per_trial", data.get("seeds_per_trial", 1), 1, 1000),
+        seed_pool=_parse_seed_pool(data.get("seed_pool"), study_seed),
+        metric=schema.check_choice(f"{name}.metric", data.get("metric", "mean_reward"), tuple(METRICS)),
+        aggregate=aggregate,
+        quantile=_fraction(f"{name}.quantile", data["quantile"]) if "quantile" in data else ObjectiveSpec.quantile,
+        failure=_parse_failure(data.get("failure")),
+        on_diverged=schema.check_choice(f"{name}.on_diverged", data.get("on_diverged", "prune"), ("prune", "fail")))
+    if spec.seeds_per_trial > spec.seed_pool.size:
+        raise InputError(f"{name}.seeds_per_trial = {spec.seeds_per_trial} exceeds the {spec.seed_pool.size} seeds "
+                         f"of seed_pool {spec.seed_pool.text()}")
+    if aggregate in FAILURE_AGGREGATES and spec.failure is None:
+        raise InputError(f"{name}.aggregate = {aggregate} needs {name}.failure ({{baseline_factor: 2.0}} or "
+                         "{threshold: x}): when a seed counts as failed")
     problems.make_test_case(benchmark, spec.test_case, spec.options)   # its name and options are checked here
     return spec
+
+
+def _parse_select(data: Any, objectives: int) -> SelectSpec | None:
+    if data is None:
+        if objectives > 1:
+            raise InputError("select: a multi-objective study needs a selection rule for `best`: "
+                             "{objective: 0} (the best on objective 0 among the Pareto front) or {weights: [..]}")
+        return None
+    data = mapping("select", data)
+    check_keys(data, SelectSpec, "select.")
+    if len(data) != 1:
+        raise InputError("select: give exactly one of objective (an index) or weights (one per objective)")
+    if "objective" in data:
+        return SelectSpec(objective=count("select.objective", data["objective"], 0, objectives - 1))
+    weights = data["weights"]
+    if not isinstance(weights, list) or len(weights) != objectives:
+        raise InputError(f"select.weights: expected a list of {objectives} numbers, one per objective")
+    parsed = tuple(schema.parse_number(f"select.weights[{i}]", w) for i, w in enumerate(weights))
+    if any(w < 0 for w in parsed) or not any(parsed):
+        raise InputError("select.weights: each weight >= 0, not all 0 (minimised objectives are negated)")
+    return SelectSpec(objective=None, weights=parsed)
 
 
 def _parse_lease(data: Any) -> lease.LeasePolicy:
@@ -212,7 +474,7 @@ def fingerprint_parts(definition: StudyDefinition) -> dict[str, Any]:
     return {"problem": {"benchmark": d.benchmark, "method": d.method, **d.problem.problem_signature()},
             "search space": d.problem.search_signature(),
             "fixed values": d.problem.fixed,
-            "objective": dataclasses.asdict(d.objective)}
+            "objective": [_objective_dict(o) for o in d.objectives]}
 
 
 def fingerprint(definition: StudyDefinition) -> str:
@@ -257,11 +519,14 @@ def make_sampler(spec: SamplerSpec, seed: int) -> optuna.samplers.BaseSampler:
 
 
 def make_pruner(definition: StudyDefinition) -> optuna.pruners.BasePruner:
-    """The pruner over the problem's intermediate values (their steps: `problem.report_every`)."""
+    """The pruner over the trial's intermediate values: training steps (their unit:
+    `problem.report_every`) or, for wilcoxon, seed indices."""
     spec, every = definition.pruner, definition.problem.report_every
     if spec.name == "median":
         return optuna.pruners.MedianPruner(n_startup_trials=spec.startup_trials,
                                            n_warmup_steps=spec.warmup_evaluations * every)
+    if spec.name == "wilcoxon":
+        return optuna.pruners.WilcoxonPruner(p_threshold=spec.p_threshold, n_startup_steps=spec.n_startup_steps)
     if spec.name == "successive_halving":
         return optuna.pruners.SuccessiveHalvingPruner(min_resource=spec.min_evaluations * every,
                                                       reduction_factor=spec.reduction_factor)

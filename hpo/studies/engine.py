@@ -7,6 +7,7 @@ command line never set follows the definition file.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import itertools
 import logging
@@ -25,6 +26,7 @@ from hpo.studies.definition import (StudyDefinition, describe_changes, fingerpri
 log = logging.getLogger(__name__)
 
 OVERRIDES_ATTR = "overrides"       # study user attr: {"trials": n, "workers": n} set on the command line
+SEED_POOL_ATTR = "seed_pool"       # study user attr: {"low": a, "high": b}, the trials' seed pool
 
 
 def open_study(url: str, name: str, *, sampler_seed: int | None = None,
@@ -42,6 +44,9 @@ def open_study(url: str, name: str, *, sampler_seed: int | None = None,
 def store_definition(study: optuna.Study, definition: StudyDefinition, source: str | None,
                       overrides: dict[str, int]) -> None:
     study.set_user_attr("definition", definition.to_dict())
+    if not definition.problem.queued_only:
+        # the tuning seeds, where sweeps look for them (hpo.sweeps refuses them as test seeds)
+        study.set_user_attr(SEED_POOL_ATTR, dataclasses.asdict(definition.objective.seed_pool))
     study.set_user_attr("fingerprint", fingerprint(definition))
     study.set_user_attr("fingerprint_parts", fingerprint_parts(definition))
     study.set_user_attr("source", source)
@@ -108,7 +113,7 @@ def launch(path: str | Path, *, name: str | None = None, storage_url: str | None
     params = definition.problem.paper_params(definition) if enqueue_paper else None
     url = storage.resolve_url(storage_url)
     storage.check_writable(url)
-    study = storage.create_study(storage.open_storage(url, create=True), name)
+    study = storage.create_study(storage.open_storage(url, create=True), name, definition.directions)
     store_definition(study, definition, str(Path(path).resolve()), overrides)
     if params is not None:
         study.enqueue_trial(params, user_attrs={"source": "paper"})

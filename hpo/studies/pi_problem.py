@@ -1,5 +1,6 @@
 """Baseline studies (method pi): the benchmark's baseline PI with the trial's gains on the
-objective test case; no training, so nothing to prune and one deterministic value per trial."""
+objective test case, once per seed (its episodes re-seeded from the seed: loads, initial states
+and noise), every trial on the same seeds. No training, so the only pruning is across seeds."""
 from __future__ import annotations
 
 import dataclasses
@@ -11,7 +12,9 @@ import optuna
 from envs.errors import InputError
 from hpo import schema
 from hpo.studies.parse import check_keys, flag, mapping
-from hpo.studies.problems import Problem, diverged, make_test_case
+from envs.testcases import TestResult
+from hpo.studies.objectives import Spend, reseeded, score_seeds
+from hpo.studies.problems import Problem, make_test_case
 
 
 @dataclass(frozen=True)
@@ -37,6 +40,7 @@ def _make_baseline(benchmark: str, gains):
 @dataclass(frozen=True)
 class PIProblem(Problem):
     KEYS: ClassVar[list[str]] = ["search", "fixed"]
+    shared_seeds: ClassVar[bool] = True
 
     benchmark: str
     search: dict[str, GainRange]
@@ -87,13 +91,10 @@ class PIProblem(Problem):
     def search_signature(self) -> dict[str, str]:
         return {name: f"[{r.low:g}, {r.high:g}]{' log' if r.log else ''}" for name, r in self.search.items()}
 
-    def check_objective(self, objective) -> None:
-        if objective.seeds_per_trial != 1:
-            raise InputError("objective.seeds_per_trial: method pi is deterministic; leave it at 1")
-
     def check_pruner(self, pruner) -> None:
-        if pruner.name != "none":
-            raise InputError(f"pruner.name = {pruner.name}: method pi reports no intermediate values; use none")
+        if pruner.axis == "training_steps":
+            raise InputError(f"pruner.name = {pruner.name}: method pi trains nothing, so it has no learning curve; "
+                             "use wilcoxon (across seeds) or none")
 
     def objective(self, definition) -> PIObjective:
         return PIObjective(definition)
@@ -114,20 +115,23 @@ class PIProblem(Problem):
 
 
 class PIObjective:
-    """The baseline with the trial's gains on the objective test case."""
+    """The baseline with the trial's gains on the objective test case, re-seeded per seed."""
 
     def __init__(self, definition):
         self.definition, self.problem = definition, definition.problem
         objective = definition.objective
         self.test_case = make_test_case(definition.benchmark, objective.test_case, objective.options)
+        self._baselines: dict[int, TestResult] = {}
 
-    def __call__(self, trial: optuna.Trial) -> float:
+    def __call__(self, trial: optuna.Trial) -> float | list[float]:
         p = self.problem
         gains = {name: trial.suggest_float(name, r.low, r.high, log=r.log) for name, r in p.search.items()}
         controller = _make_baseline(p.benchmark, _gains_type(p.benchmark)(**p.fixed, **gains))
-        try:
-            result = self.test_case.run(controller)
-        except FloatingPointError as exc:
-            return diverged(trial, str(exc), self.definition.objective.on_diverged)
-        trial.set_user_attr("mean_reward_noise_free", result.mean_reward_noise_free)
-        return result.mean_reward
+        return score_seeds(trial, self.definition, self.definition.seeds_of(trial.user_attrs["seed"]),
+                           lambda k, seed: reseeded(self.test_case, seed).run(controller), self.baseline, Spend())
+
+    def baseline(self, seed: int) -> TestResult:
+        """The authors' gains on the test case re-seeded with `seed` (once per seed and process)."""
+        if seed not in self._baselines:
+            self._baselines[seed] = reseeded(self.test_case, seed).run(_make_baseline(self.problem.benchmark, None))
+        return self._baselines[seed]

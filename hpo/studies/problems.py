@@ -24,6 +24,7 @@ class Problem:
     KEYS: ClassVar[list[str]] = []
     queued_only: ClassVar[bool] = False    # workers run only enqueued trials (sweep cells), never sample new ones
     launch_hint: ClassVar[str | None] = None   # why `study launch` cannot make this kind, if it cannot
+    shared_seeds: ClassVar[bool] = False   # every trial evaluates the pool's first seeds (else its own draw)
     fixed: dict[str, Any]
     report_every: int = 1              # training steps between intermediate values (pruners' step unit)
 
