@@ -392,7 +392,12 @@ def test_agent_study_with_the_paper_trial(tmp_path):
     config = schema.config_from_params(trials[0].params, "sec-ddpg", definition["fixed"])
     for name in definition["search"]:
         assert config[name] == pytest.approx(paper[name], rel=1e-9)
-    assert sorted(trials[1].intermediate_values) == [150, 300] and trials[1].user_attrs["seeds"] == [1]
+    assert sorted(trials[1].intermediate_values) == [150, 300]
+    # one seed from the default tuning pool, its metrics and the budget it spent on the trial
+    pool = load(tmp_path, "sec").user_attrs["seed_pool"]
+    assert len(trials[1].user_attrs["seeds"]) == 1 and pool["low"] <= trials[1].user_attrs["seeds"][0] <= pool["high"]
+    assert trials[1].user_attrs["seed_mean_reward"] == [trials[1].value]
+    assert trials[1].user_attrs["train_steps"] == 300 and trials[1].user_attrs["eval_steps"] == 3 * 100
     run_file = studies.best("sec", out=tmp_path / "best.yaml", storage_url=url_of(tmp_path))
     spec = schema.read_run_file(run_file)
     assert spec.steps == 300 and spec.config["critic_neurons"] == 16

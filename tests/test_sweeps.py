@@ -12,6 +12,7 @@ import pytest
 import yaml
 from optuna.trial import TrialState
 
+from envs.errors import InputError
 from hpo import storage, studies, sweeps
 from hpo.cli import main
 
@@ -163,9 +164,17 @@ def test_a_failing_cell_is_recorded_and_does_not_stop_the_sweep(tmp_path, monkey
 def test_a_sweep_from_a_study_refuses_its_tuning_seeds(tmp_path, capsys):
     definition = {"benchmark": "grid", "method": "sec-ddpg", "budget_steps": 300, "trials": 2, "workers": 1,
                   "seed": 5, "search": ["learning_rate", "gamma"], "fixed": TINY,
-                  "objective": {"options": {"episodes": 1, "episode_steps": 100}}}
+                  "objective": {"options": {"episodes": 1, "episode_steps": 100}, "seed_pool": "5-9"}}
     (tmp_path / "s.yaml").write_text(yaml.safe_dump(definition))
     studies.launch(tmp_path / "s.yaml", name="tuned", storage_url=url_of(tmp_path))
+    # the whole pool is refused, not only the seeds the 2 trials happened to draw from it
+    drawn = {s for t in storage.load_study(storage.open_storage(url_of(tmp_path)), "tuned").trials
+             for s in t.user_attrs["seeds"]}
+    assert drawn <= {5, 6, 7, 8, 9}
+    undrawn = min({5, 6, 7, 8, 9} - drawn)
+    with pytest.raises(InputError, match=f"seed {undrawn} was a tuning seed of study:tuned"):
+        sweeps.run(config="study:tuned", seeds=str(undrawn), name="z", test_cases=["steady-state"],
+                   storage_url=url_of(tmp_path), root=tmp_path / "z", progress=False)
     argv = ["sweep", "run", "--config", "study:tuned#2", "--seeds", "0-5", "--name", "x", "--testcases",
             "steady-state", "--storage", url_of(tmp_path), "--root", str(tmp_path / "x")]
     assert main(argv) == 2

@@ -4,6 +4,8 @@
   samplers and pruners;
 - `problems`: the kinds of study problem (`agent_problem`, `pi_problem`), which parse their part
   of the definition, sign it, run trials, give the paper's parameters and write the best run file;
+- `objectives`: what a trial does with its seeds (per-seed metrics, aggregates, failures, pruning
+  across seeds, the env steps spent), for every kind of problem;
 - `engine`: launch and resume (worker processes, leases, the budget);
 - `results`: status, the trials table (export) and the best trial's run file.
 """

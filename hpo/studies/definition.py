@@ -68,6 +68,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -154,7 +155,7 @@ class ObjectiveSpec:
     test_case: str = "hpo"
     options: dict[str, Any] = field(default_factory=dict)
     seeds_per_trial: int = 1
-    seed_pool: SeedPool | None = None      # None only before the parser fills in the study's default
+    seed_pool: SeedPool = SeedPool.default(0)   # the parser derives the default from the study's seed
     metric: str = "mean_reward"
     aggregate: str = "mean"
     quantile: float = 0.25                 # aggregate quantile: the fraction of seeds worse than it
@@ -445,7 +446,7 @@ def _parse_select(data: Any, objectives: int) -> SelectSpec | None:
     if "objective" in data:
         return SelectSpec(objective=count("select.objective", data["objective"], 0, objectives - 1))
     weights = data["weights"]
-    if not isinstance(weights, list) or len(weights) != objectives:
+    if not isinstance(weights, (list, tuple)) or len(weights) != objectives:
         raise InputError(f"select.weights: expected a list of {objectives} numbers, one per objective")
     parsed = tuple(schema.parse_number(f"select.weights[{i}]", w) for i, w in enumerate(weights))
     if any(w < 0 for w in parsed) or not any(parsed):
@@ -526,7 +527,9 @@ def make_pruner(definition: StudyDefinition) -> optuna.pruners.BasePruner:
         return optuna.pruners.MedianPruner(n_startup_trials=spec.startup_trials,
                                            n_warmup_steps=spec.warmup_evaluations * every)
     if spec.name == "wilcoxon":
-        return optuna.pruners.WilcoxonPruner(p_threshold=spec.p_threshold, n_startup_steps=spec.n_startup_steps)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            return optuna.pruners.WilcoxonPruner(p_threshold=spec.p_threshold, n_startup_steps=spec.n_startup_steps)
     if spec.name == "successive_halving":
         return optuna.pruners.SuccessiveHalvingPruner(min_resource=spec.min_evaluations * every,
                                                       reduction_factor=spec.reduction_factor)

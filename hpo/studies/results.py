@@ -162,12 +162,12 @@ def trials_frame(name: str, *, storage_url: str | None = None):
     for t in study.get_trials(deepcopy=False):
         duration = (t.datetime_complete - t.datetime_start).total_seconds() \
             if t.datetime_complete and t.datetime_start else None
-        row: dict[str, Any] = {"number": t.number, "state": t.state.name, "value": t.value,
+        row: dict[str, Any] = {"number": t.number, "state": t.state.name, "value": None if multi else t.value,
                                "retry_of": lease.retried_from(t), "datetime_start": t.datetime_start,
                                "datetime_complete": t.datetime_complete, "duration_s": duration}
         if multi:
             row.update({f"value_{i}": v for i, v in enumerate(t.values or [None] * len(definition.objectives))})
-            row["value"], row["pareto"] = None, t.number in pareto
+            row["pareto"] = t.number in pareto
         # per-seed lists in seed order: the objective's metric, and the noise-free reward
         row["seed_values"] = json.dumps(t.user_attrs.get(f"seed_{metric}", []))
         row["seed_values_noise_free"] = json.dumps(t.user_attrs.get("seed_mean_reward_noise_free", []))
