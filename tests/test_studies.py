@@ -397,7 +397,8 @@ def test_agent_study_with_the_paper_trial(tmp_path):
     pool = load(tmp_path, "sec").user_attrs["seed_pool"]
     assert len(trials[1].user_attrs["seeds"]) == 1 and pool["low"] <= trials[1].user_attrs["seeds"][0] <= pool["high"]
     assert trials[1].user_attrs["seed_mean_reward"] == [trials[1].value]
-    assert trials[1].user_attrs["train_steps"] == 300 and trials[1].user_attrs["eval_steps"] == 3 * 100
+    # evaluations: 2 = one at step 150, the last at the end (100 test steps each)
+    assert trials[1].user_attrs["train_steps"] == 300 and trials[1].user_attrs["eval_steps"] == 2 * 100
     run_file = studies.best("sec", out=tmp_path / "best.yaml", storage_url=url_of(tmp_path))
     spec = schema.read_run_file(run_file)
     assert spec.steps == 300 and spec.config["critic_neurons"] == 16

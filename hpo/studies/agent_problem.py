@@ -142,7 +142,10 @@ class AgentObjective:
             result = training.train(spec, seed=seed, progress=False, eval_callback=report,
                                     eval_every=p.report_every if curve else None)
             spend.train_steps = (k + 1) * p.budget_steps
-            return self._score(result.model, spec)
+            score = self._score(result.model, spec)
+            if curve:      # the last point of the seed's learning curve
+                trial.report(getattr(score, d.objective.metric), (k + 1) * p.budget_steps)
+            return score
 
         return score_seeds(trial, d, d.seeds_of(trial.user_attrs["seed"]), run_seed, self.baseline, spend)
 
