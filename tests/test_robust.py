@@ -229,3 +229,23 @@ def test_the_definition_round_trips_with_every_new_setting(tmp_path):
     definition = studies.load_definition(definition_file(tmp_path, objective, select={"weights": [1, 0.5]}))
     assert studies.parse_definition(definition.to_dict()) == definition
     assert definition.directions == ("minimize", "minimize")
+
+
+@pytest.mark.slow
+def test_an_agent_trial_with_seed_pruning_trains_and_scores_each_seed(tmp_path):
+    tiny = {"actor_layers": 1, "actor_neurons": 10, "critic_layers": 1, "critic_neurons": 16, "batch_size": 16,
+            "train_freq": 50, "episode_steps": 150, "learning_starts": 50}
+    data = {"benchmark": "grid", "method": "sec-ddpg", "budget_steps": 300, "evaluations": 2, "trials": 1,
+            "search": ["learning_rate", "gamma"], "fixed": tiny, "pruner": {"name": "wilcoxon"},
+            "objective": {"options": {"episodes": 1, "episode_steps": 100}, "seeds_per_trial": 2,
+                          "seed_pool": "0-9", "metric": "rms_error", "aggregate": "median"},
+            "lease": {"heartbeat_s": 1, "grace_s": 5}}
+    path = tmp_path / "agent.yaml"
+    path.write_text(yaml.safe_dump(data))
+    study, definition, _ = run_in_process(tmp_path, path, [{"learning_rate": 1e-3, "gamma": 0.9}])
+    trial = study.get_trials()[0]
+    assert trial.state == TrialState.COMPLETE and len(trial.user_attrs["seeds"]) == 2
+    assert trial.value == pytest.approx(float(np.median(trial.user_attrs["seed_rms_error"])))
+    # a seed-axis pruner sees one value per seed (at its index), no learning curve
+    assert trial.intermediate_values == dict(enumerate(trial.user_attrs["seed_rms_error"]))
+    assert trial.user_attrs["train_steps"] == 600 and trial.user_attrs["eval_steps"] == 200
