@@ -304,7 +304,7 @@ def _finish(study: optuna.Study, trial: optuna.Trial, start: tuple[float, float]
         frozen = study.tell(trial, value, skip_if_finished=True)      # a NaN value makes it FAIL
     else:
         frozen = study.tell(trial, state=state, skip_if_finished=True)
-    detail = f"values {', '.join(f'{v:.6g}' for v in frozen.values)}" if frozen.state == TrialState.COMPLETE else \
+    detail = f"value {', '.join(f'{v:.6g}' for v in frozen.values)}" if frozen.state == TrialState.COMPLETE else \
         frozen.user_attrs.get("diverged") or next(iter(attrs.values()), "")
     log.info("trial %d %s %s (%.2f s)", trial.number, frozen.state.name, detail, seconds)
     return frozen

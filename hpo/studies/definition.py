@@ -52,7 +52,9 @@ Seeds: each trial draws its `seeds_per_trial` seeds (distinct) from the pool. An
 them with its own seed (every trial trains on other seeds); a pi trial runs the objective test case
 once per seed, its episodes re-seeded from the seed (hpo.studies.objectives.reseeded: new loads,
 initial states and noise), and every pi trial uses the pool's first seeds, so trials are compared
-on the same noise (common random numbers; the Wilcoxon test pairs them exactly).
+on the same noise (common random numbers; the Wilcoxon test pairs them exactly). Agent trials
+train on different seeds, so the Wilcoxon test pairs seed indices: under the null hypothesis (the
+same distribution over seeds) that pairing is as good as any, though noisier than pi's.
 
 A multi-objective study lists its objectives under `objective`: every entry scores the same
 test-case runs, so test_case, options, seeds_per_trial, seed_pool, failure and on_diverged are the
