@@ -86,7 +86,8 @@ def score_seeds(trial: optuna.Trial, definition: StudyDefinition, seeds: list[in
             try:
                 result = run_seed(k, seed)
             except FloatingPointError as exc:
-                return diverged(trial, f"seed {seed}: {exc}", objective.on_diverged)
+                failed_value = diverged(trial, f"seed {seed}: {exc}", objective.on_diverged)   # NaN: FAIL
+                return failed_value if len(definition.objectives) == 1 else [failed_value] * len(definition.objectives)
             spend.eval_steps += result.steps
             for metric in SEED_METRICS:
                 per_seed[metric].append(getattr(result, metric))
