@@ -89,6 +89,7 @@ class TestResult:
     mean_reward_noise_free: float       # the same metric on the true signals: the control error
     rms_error: float                    # RMS true tracking error y* - y [V or A], scored steps, all axes
     offset: dict[str, float]            # per axis: mean over blocks of |mean true error| [V or A]
+    steps: int = 0                      # env steps the test case ran (all episodes)
     window_rewards: dict[str, float] = field(default_factory=dict)
     trace: pd.DataFrame | None = None
     # False where the plant measures exactly: mean_reward_noise_free then repeats mean_reward, and
@@ -219,6 +220,7 @@ class TestCase:
             mean_reward_noise_free=float(np.mean([self.metric(noise_free[e]) for e in per_episode])),
             rms_error=rms_error,
             offset=offset,
+            steps=len(rewards),
             window_rewards=windows,
             trace=frame if trace is True else None,
             measurement_noise=bool(plant.has_measurement_noise),

@@ -203,7 +203,7 @@ def test_a_crafted_model_zip_does_not_run_code(finished_run, tmp_path, capsys):
     capsys.readouterr()
     assert main(["evaluate", "--agent", str(run), "--testcase", "steady-state", "--json"]) == 0
     assert not marker.exists()
-    assert json.loads(capsys.readouterr().out)["mean_reward"] < 0
+    assert json.loads(capsys.readouterr().out)[0]["mean_reward"] < 0
 
 
 def test_a_pickled_checkpoint_is_refused_without_loading_it(killed_run, tmp_path, capsys):

@@ -235,8 +235,8 @@ def test_the_largest_seed_runs_its_second_trial_and_resumes(tmp_path):
     ({"seed": 1e23}, [], "seed = 1e+23 must be an integer in [0, 4294967295]"),
     ({"seed": 2**32}, [], "seed = 4294967296 must be an integer in [0, 4294967295]"),
     ({}, ["--workers", "100000000000"], "--workers = 100000000000 must be an integer in [1, 4096]"),
-    ({"objective": {"options": {"episodes": 0}}}, [], "objective.options.episodes = 0 must be an integer"),
-    ({"objective": {"options": {"episode_steps": -5}}}, [], "objective.options.episode_steps = -5 must be"),
+    ({"objective": {"options": {"episodes": 0}}}, [], "episodes = 0 must be an integer"),
+    ({"objective": {"options": {"episode_steps": -5}}}, [], "episode_steps = -5 must be an integer"),
 ])
 def test_bad_values_are_refused_before_the_study_exists(tmp_path, capsys, change, flags, message):
     definition = {**yaml.safe_load(pi_study(tmp_path / "pi.yaml").read_text()), **change}

@@ -7,6 +7,7 @@ command line never set follows the definition file.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import itertools
 import logging
@@ -76,6 +77,7 @@ def _start_line(study: optuna.Study, definition: StudyDefinition) -> None:
         log.warning("study %s: %d workers on %d CPU cores; each worker is a process of about %d MB "
                     "(%.1f GB in all) and they share the cores", study.study_name, definition.workers, cores,
                     WORKER_MEMORY_MB, definition.workers * WORKER_MEMORY_MB / 1000)
+SEED_POOL_ATTR = "seed_pool"       # study user attr: {"low": a, "high": b}, the trials' seed pool
 
 
 def open_study(url: str, name: str, *, sampler_seed: int | None = None,
@@ -93,6 +95,9 @@ def open_study(url: str, name: str, *, sampler_seed: int | None = None,
 def store_definition(study: optuna.Study, definition: StudyDefinition, source: str | None,
                       overrides: dict[str, int]) -> None:
     study.set_user_attr("definition", definition.to_dict())
+    if not definition.problem.queued_only:
+        # the tuning seeds, where sweeps look for them (hpo.sweeps refuses them as test seeds)
+        study.set_user_attr(SEED_POOL_ATTR, dataclasses.asdict(definition.objective.seed_pool))
     study.set_user_attr("fingerprint", fingerprint(definition))
     study.set_user_attr("fingerprint_parts", fingerprint_parts(definition))
     study.set_user_attr("source", source)
@@ -168,7 +173,7 @@ def launch(path: str | Path, *, name: str | None = None, storage_url: str | None
     storage.check_writable(url)
     from hpo.executors import get_executor
     get_executor(executor, scheduler)       # a bad --executor is refused before the study is made
-    study = storage.create_study(storage.open_storage(url, create=True), name)
+    study = storage.create_study(storage.open_storage(url, create=True), name, definition.directions)
     store_definition(study, definition, str(Path(path).resolve()), overrides)
     if params is not None:
         study.enqueue_trial(params, user_attrs={"source": "paper"})
