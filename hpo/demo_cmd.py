@@ -40,7 +40,7 @@ def pi_baseline_table(out: Path) -> Path:
     for name in tqdm(grid.test_case_names(), desc="grid PI test cases", unit="case"):
         rows.append(grid.test_case(name).run(grid.baseline()).summary())
     table = pd.DataFrame(rows).set_index("test_case")
-    print(table.to_string(float_format=lambda v: f"{v:.5f}"))
+    print(table.to_string(float_format=lambda v: f"{v:.5f}", na_rep="n/a"))
     return write_table(table, out / "grid_pi_baseline")[1]
 
 
