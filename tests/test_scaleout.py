@@ -126,7 +126,7 @@ def test_a_study_on_dask_keeps_its_exact_budget(tmp_path):
     complete = [t for t in trials if t.state == TrialState.COMPLETE]
     assert not [t for t in trials if t.state in (TrialState.RUNNING, TrialState.WAITING)]
     assert len(complete) == 6 and len({tuple(sorted(t.params.items())) for t in complete}) == 6
-    assert all("dask_pid" in t.user_attrs and "mean_reward_noise_free" in t.user_attrs for t in complete)
+    assert all("dask_pid" in t.user_attrs and "seed_mean_reward_noise_free" in t.user_attrs for t in complete)
 
 
 @pytest.mark.postgres
