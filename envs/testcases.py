@@ -30,10 +30,13 @@ MAX_EPISODES = 100_000
 MAX_STEPS = 100_000_000          # 10 000 s of plant time at ts = 1e-4 s
 
 
-def check_count(name: str, value: Any, minimum: int, maximum: int) -> int:
-    """A test-case count option as an int in [minimum, maximum]; InputError naming it otherwise."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not minimum <= value <= maximum:
-        raise InputError(f"{name} = {value!r} must be an integer in [{minimum}, {maximum}]")
+def check_count(name: str, value: Any, minimum: int, maximum: int | None = None) -> int:
+    """A count (a test-case option, a study file's integer) as an int in [minimum, maximum]
+    (no upper bound where `maximum` is None); InputError naming it otherwise."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum \
+            or (maximum is not None and value > maximum):
+        bound = f"in [{minimum}, {maximum}]" if maximum is not None else f">= {minimum}"
+        raise InputError(f"{name} = {value!r} must be an integer {bound}")
     return int(value)
 
 

@@ -29,16 +29,17 @@ def write_atomic(path: str | Path, option: str = "output") -> Iterator[Path]:
             tmp.unlink()
 
 
-def check_output_file(option: str, path: str | Path, suffixes: tuple[str, ...]) -> Path:
+def check_output_file(option: str, path: str | Path, suffixes: tuple[str, ...] | None = None) -> Path:
     """`path` as a file the command can write at its end, checked before any work: InputError for
-    a directory, a missing or non-directory parent, or a suffix outside `suffixes`. A read-only
-    location shows when the file is first opened (`write_atomic`), which callers do before the run."""
+    a directory, a missing or non-directory parent, or (where `suffixes` is given) another suffix.
+    A read-only location shows when the file is first opened (`write_atomic`), which callers do
+    before the run."""
     path = Path(path)
     if path.is_dir():
-        raise InputError(f"{option} {path}: is a directory; give a file name")
+        raise InputError(f"{option}: {path} is a directory; give a file name")
     if not path.parent.is_dir():
         what = "is not a directory" if path.parent.exists() else "does not exist"
-        raise InputError(f"{option} {path}: directory {path.parent} {what}")
-    if path.suffix.lower() not in suffixes:
-        raise InputError(f"{option} {path}: expected a {' or '.join(suffixes)} file")
+        raise InputError(f"{option}: {path}: directory {path.parent} {what}")
+    if suffixes is not None and path.suffix.lower() not in suffixes:
+        raise InputError(f"{option}: {path}: expected a {' or '.join(suffixes)} file")
     return path

@@ -131,8 +131,9 @@ def _log_setup() -> None:
     optuna.logging.set_verbosity(optuna.logging.WARNING)
 
 
-def _run_study(start, name: str, storage_url: str | None) -> int:
-    """Run `start()` (launch or resume); one readable line for a halted or interrupted study."""
+def run_guarded(start, name: str, storage_url: str | None, kind: str = "study", work: str = "trials") -> int:
+    """Run `start()` (launch, resume, a sweep run); one readable line for a halted or interrupted
+    run of `kind` (study | sweep), whose running `work` (trials | cells) were re-queued."""
     from hpo import workers
 
     _log_setup()
@@ -141,12 +142,12 @@ def _run_study(start, name: str, storage_url: str | None) -> int:
     except workers.WorkerError as exc:
         from hpo import studies
         halted = studies.status(name, storage_url=storage_url).halted
-        print(f"sec-hpo: error: study {name} stopped: {halted or exc}; fix it, then "
-              f"`sec-hpo study resume {name}`", file=sys.stderr)
+        print(f"sec-hpo: error: {kind} {name} stopped: {halted or exc}; fix it, then "
+              f"`sec-hpo {kind} resume {name}`", file=sys.stderr)
         return 1
     except workers.Interrupted as exc:
-        print(f"sec-hpo: interrupted by {exc}: running trials were failed and re-queued; continue with "
-              f"`sec-hpo study resume {name}`", file=sys.stderr)
+        print(f"sec-hpo: interrupted by {exc}: running {work} were failed and re-queued; continue with "
+              f"`sec-hpo {kind} resume {name}`", file=sys.stderr)
         return 130
     print(result.text())
     return 0
@@ -157,7 +158,7 @@ def run_launch(args: argparse.Namespace) -> int:
 
     from hpo import studies
     name = args.name if args.name is not None else Path(args.definition).stem
-    return _run_study(lambda: studies.launch(args.definition, name=name, storage_url=args.storage,
+    return run_guarded(lambda: studies.launch(args.definition, name=name, storage_url=args.storage,
                                              trials=args.trials, workers=args.workers,
                                              enqueue_paper=args.enqueue_paper, executor=args.executor,
                                              scheduler=args.scheduler, create_only=args.create_only),
@@ -166,7 +167,7 @@ def run_launch(args: argparse.Namespace) -> int:
 
 def run_resume(args: argparse.Namespace) -> int:
     from hpo import studies
-    return _run_study(lambda: studies.resume(args.name, storage_url=args.storage, trials=args.trials,
+    return run_guarded(lambda: studies.resume(args.name, storage_url=args.storage, trials=args.trials,
                                              workers=args.workers, definition_path=args.definition,
                                              force=args.force, executor=args.executor, scheduler=args.scheduler),
                       args.name, args.storage)

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 from hpo.study_cmd import STORAGE_HELP, add_executor_options, add_worker_options, serve
 
@@ -73,37 +72,25 @@ def register(subparsers) -> None:
         sub.add_argument("--storage", metavar="URL", help=STORAGE_HELP)
 
 
-def _guarded(start, name: str) -> int:
-    from hpo import workers
-    from hpo.study_cmd import _log_setup
-
-    _log_setup()
-    try:
-        result = start()
-    except workers.Interrupted as exc:
-        print(f"sec-hpo: interrupted by {exc}: running cells were failed and re-queued; continue with "
-              f"`sec-hpo sweep resume {name}`", file=sys.stderr)
-        return 130
-    print(result.text())
-    return 0
-
-
 def run_run(args: argparse.Namespace) -> int:
     from hpo import sweeps
-    return _guarded(lambda: sweeps.run(config=args.config, benchmark=args.benchmark, methods=args.methods,
+    from hpo.study_cmd import run_guarded
+    return run_guarded(lambda: sweeps.run(config=args.config, benchmark=args.benchmark, methods=args.methods,
                                        seeds=args.seeds, steps=args.steps, workers=args.workers, name=args.name,
                                        test_cases=args.testcases, storage_url=args.storage, root=args.root,
                                        allow_tuning_seeds=args.allow_tuning_seeds, executor=args.executor,
                                        scheduler=args.scheduler, progress=not args.no_progress,
                                        create_only=args.create_only),
-                    args.name)
+                       args.name, args.storage, kind="sweep", work="cells")
 
 
 def run_resume(args: argparse.Namespace) -> int:
     from hpo import sweeps
-    return _guarded(lambda: sweeps.resume(args.name, storage_url=args.storage, workers=args.workers,
+    from hpo.study_cmd import run_guarded
+    return run_guarded(lambda: sweeps.resume(args.name, storage_url=args.storage, workers=args.workers,
                                           executor=args.executor, scheduler=args.scheduler,
-                                          progress=not args.no_progress), args.name)
+                                          progress=not args.no_progress),
+                       args.name, args.storage, kind="sweep", work="cells")
 
 
 def run_worker(args: argparse.Namespace) -> int:

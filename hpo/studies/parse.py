@@ -4,9 +4,9 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-import numpy as np
 
 from envs.errors import InputError
+from envs.testcases import check_count as count  # noqa: F401  (the one count check, re-exported)
 
 
 def check_keys(data: dict[str, Any], allowed: list[str] | type, prefix: str = "") -> None:
@@ -22,14 +22,6 @@ def mapping(name: str, value: Any) -> dict[str, Any]:
     if not isinstance(value, dict):
         raise InputError(f"{name}: expected a mapping, got {type(value).__name__}")
     return dict(value)
-
-
-def count(name: str, value: Any, minimum: int, maximum: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum \
-            or (maximum is not None and value > maximum):
-        bound = f"in [{minimum}, {maximum}]" if maximum is not None else f">= {minimum}"
-        raise InputError(f"{name} = {value!r} must be an integer {bound}")
-    return int(value)
 
 
 def flag(name: str, value: Any) -> bool:

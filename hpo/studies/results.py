@@ -16,7 +16,7 @@ import yaml
 from optuna.trial import FrozenTrial, TrialState
 
 from envs.errors import InputError
-from hpo import lease, schema, storage
+from hpo import atomic, lease, schema, storage
 from hpo import workers as worker_pool
 from hpo.studies.definition import SelectSpec, StudyDefinition
 from hpo.studies.definition import parse_definition
@@ -242,22 +242,12 @@ def list_studies(*, storage_url: str | None = None) -> list[StudySummary]:
     return summaries
 
 
-def check_output_file(option: str, out: Path) -> Path:
-    """An output file path whose directory exists and that is not a directory itself."""
-    if not out.parent.is_dir():
-        raise InputError(f"{option}: directory {out.parent} does not exist")
-    if out.is_dir():
-        raise InputError(f"{option}: {out} is a directory; give a file name")
-    return out
-
-
 def export(name: str, *, fmt: str, out: str | Path | None = None, storage_url: str | None = None) -> Path:
     """Write the trials table (`trials_frame`) as csv or parquet; returns the file."""
     schema.check_choice("--format", fmt, ("csv", "parquet"))
-    out = check_output_file("--out", Path(out) if out is not None else Path(f"{storage.check_study_name(name)}_trials.{fmt}"))
+    out = atomic.check_output_file("--out", Path(out) if out is not None else Path(f"{storage.check_study_name(name)}_trials.{fmt}"))
     frame = trials_frame(name, storage_url=storage_url)
-    from hpo.atomic import write_atomic
-    with write_atomic(out, "--out") as tmp:
+    with atomic.write_atomic(out, "--out") as tmp:
         if fmt == "csv":
             frame.to_csv(tmp, index=False)
         else:
@@ -268,7 +258,7 @@ def export(name: str, *, fmt: str, out: str | Path | None = None, storage_url: s
 def best(name: str, *, out: str | Path, storage_url: str | None = None) -> Path:
     """Write the best trial's configuration: a run file (hpo.schema) for agents, which `sec-hpo
     train --config` and sweeps read; for pi the gains under `config`."""
-    out = check_output_file("--out", Path(out))
+    out = atomic.check_output_file("--out", Path(out))
     study, definition = open_study(storage.resolve_url(storage_url), name, read_only=True)
     trial = best_trial(study, definition)
     if trial is None:
@@ -278,7 +268,6 @@ def best(name: str, *, out: str | Path, storage_url: str | None = None) -> Path:
     rule = f" (Pareto trial chosen by select: {dataclasses.asdict(definition.select)})" if definition.select else ""
     header = (f"# best trial {trial.number} of study {name}: value{'s' if len(trial.values) > 1 else ''} {values}"
               f"{rule}, seeds {trial.user_attrs.get('seeds')}\n")
-    from hpo.atomic import write_atomic
-    with write_atomic(out, "--out") as tmp:
+    with atomic.write_atomic(out, "--out") as tmp:
         tmp.write_text(header + yaml.safe_dump(data, sort_keys=False))
     return out
