@@ -117,6 +117,33 @@ def test_killing_a_dask_worker_mid_cell_then_resume_trains_nothing_twice(referen
 
 
 @pytest.mark.dask
+def test_a_cell_whose_dask_workers_die_too_often_is_failed_requeued_and_trained_once_more(reference, tmp_path):
+    """With allowed-failures 0 the scheduler gives the killed cell up at once (KilledWorker): the
+    driver fails that trial with the reason, re-queues the cell, and the sweep still completes."""
+    dask_or_skip()
+    url = f"sqlite:///{tmp_path / 'g.db'}"
+    driver = subprocess.Popen(
+        [sys.executable, "-m", "hpo.cli", "sweep", "run", "--config", str(run_file(tmp_path)), "--methods",
+         "sec-ddpg", "ddpg", "--seeds", SEEDS, "--workers", "2", "--name", "g", "--testcases", "steady-state",
+         "--root", str(tmp_path / "g"), "--no-progress", "--executor", "dask", "--storage", url],
+        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+        env={**os.environ, "PYTHONPATH": str(REPO), "DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "0"})
+    victim = wait_for(lambda: running_cells(url, "g", "dask_pid"), what="a cell training on a dask worker")[0]
+    os.kill(victim.user_attrs["dask_pid"], signal.SIGKILL)
+    _, err = driver.communicate(timeout=600)
+    assert driver.returncode == 0, err
+
+    cells = trials_per_cell(url, "g")
+    lost = cells.pop(victim.user_attrs["cell"]["key"])
+    assert [t.state for t in lost] == [TrialState.FAIL, TrialState.COMPLETE]
+    assert lost[0].number == victim.number and "dask gave trial" in lost[0].user_attrs["fail_reason"]
+    assert all(len(trials) == 1 and trials[0].state == TrialState.COMPLETE for trials in cells.values())
+    assert not storage.load_study(storage.open_storage(url), "g").get_trials(
+        states=(TrialState.RUNNING, TrialState.WAITING))
+    assert per_seed(url, "g") == reference[1]
+
+
+@pytest.mark.dask
 def test_a_study_on_dask_keeps_its_exact_budget(tmp_path):
     dask_or_skip()
     url = f"sqlite:///{tmp_path / 's.db'}"
