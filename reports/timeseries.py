@@ -52,7 +52,8 @@ def timeseries_figure(traces: Mapping[str, pd.DataFrame], signals: Sequence, win
         absent = needed - set(trace.columns)
         if absent:
             raise InputError(f"trace of {label}: column(s) {', '.join(sorted(absent))} missing")
-    figure = Figure(figsize=(3.2 * len(windows), 2.2 * len(traces) + 0.6))
+    # constrained, legend below the panels: above them it would overlap the title or a one-row figure's panel titles
+    figure = Figure(figsize=(3.2 * len(windows), 2.2 * len(traces) + 0.6), layout="constrained")
     grid = figure.subplots(len(traces), len(windows), sharex="col", sharey=True, squeeze=False)
     for row, (label, trace) in enumerate(traces.items()):
         for column, (window_name, window) in enumerate(windows.items()):
@@ -74,10 +75,10 @@ def timeseries_figure(traces: Mapping[str, pd.DataFrame], signals: Sequence, win
     lines = grid[0][0].get_lines()
     references = [line for line in lines if line.get_label().endswith("(reference)")]
     figure.legend(handles=[line for line in lines if line not in references] + references[:1],
-                  labels=[name for name, _, _ in signals] + ["reference"] * bool(references), loc="upper center",
-                  ncol=len(signals) + 1, fontsize=8, bbox_to_anchor=(0.5, 1.0))
+                  labels=[name for name, _, _ in signals] + ["reference"] * bool(references), loc="outside lower center",
+                  ncol=len(signals) + 1, fontsize=8)
     if title:
-        figure.suptitle(title, y=1.04)
+        figure.suptitle(title)
     names = ", ".join(name for name, _, _ in signals)
     spans = ", ".join(f"{name} = steps {a + 1}..{b}" for name, (a, b) in windows.items())
     caption = (f"{names} of {', '.join(traces)} on the windows {spans} of the first test episode"
