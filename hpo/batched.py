@@ -37,7 +37,7 @@ import copy
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Sequence, TypeVar
 
 import numpy as np
 import pandas as pd
@@ -57,6 +57,7 @@ from hpo.training import CURVE_COLUMNS, TrainingDiverged, check_device
 
 BATCHED_BENCHMARKS = ("grid",)
 BATCHED_ALGOS = ("ddpg", "td3")
+T = TypeVar("T")
 
 
 # --- stacked networks ----------------------------------------------------------------------------
@@ -311,14 +312,19 @@ class BatchedTD3:
 
 # --- training ---------------------------------------------------------------------------------------
 
+def check_supported(benchmark: str, algo: str) -> None:
+    """InputError for a benchmark or algorithm the engine does not train."""
+    if benchmark not in BATCHED_BENCHMARKS:
+        raise InputError(f"the batched engine trains benchmark {', '.join(BATCHED_BENCHMARKS)} only, got "
+                         f"{benchmark!r} (its plant steps one env at a time; use the sb3 engine)")
+    if algo not in BATCHED_ALGOS:
+        raise InputError(f"the batched engine trains algo {', '.join(BATCHED_ALGOS)} only, got {algo!r}")
+
+
 def check_batch(spec: schema.RunSpec, seeds: Sequence[int]) -> list[int]:
     """The seeds of a batch of `spec` (distinct, each a valid seed); InputError for what the
     engine does not train."""
-    if spec.benchmark not in BATCHED_BENCHMARKS:
-        raise InputError(f"the batched engine trains benchmark {', '.join(BATCHED_BENCHMARKS)} only, got "
-                         f"{spec.benchmark!r} (its plant steps one env at a time; use the sb3 engine)")
-    if spec.algo not in BATCHED_ALGOS:
-        raise InputError(f"the batched engine trains algo {', '.join(BATCHED_ALGOS)} only, got {spec.algo!r}")
+    check_supported(spec.benchmark, spec.algo)
     seeds = [schema.check_seed(seed) for seed in seeds]
     if not seeds:
         raise InputError("seeds: give at least one seed")
@@ -429,10 +435,20 @@ def train_batched(spec: schema.RunSpec, seeds: Sequence[int], out_root: str | Pa
     TrainingDiverged naming the seeds on a non-finite action, reward or loss.
     """
     seeds = check_batch(spec, seeds)
+    run_dirs = [] if out_root is None else [Path(out_root) / run_id(spec, seed) for seed in seeds]
+    return train_batched_into(spec, seeds, run_dirs, device=device, progress=progress, torch_threads=torch_threads)
+
+
+def train_batched_into(spec: schema.RunSpec, seeds: Sequence[int], run_dirs: Sequence[str | Path], *,
+                       device: str = "cpu", progress: bool = True, torch_threads: int = 1) -> list[Path]:
+    """train_batched with the run directory of each seed given (e.g. a sweep cell's; none: [])."""
+    seeds = check_batch(spec, seeds)
     device = check_device(device)
     if torch_threads < 1:
         raise InputError(f"torch_threads = {torch_threads} must be >= 1")
-    runs = [] if out_root is None else [RunDirectory(Path(out_root) / run_id(spec, seed)) for seed in seeds]
+    if run_dirs and len(run_dirs) != len(seeds):
+        raise ValueError(f"{len(run_dirs)} run directories for {len(seeds)} seeds")
+    runs = [RunDirectory(Path(path)) for path in run_dirs]
 
     def refuse_existing() -> None:
         for run in runs:
@@ -548,11 +564,32 @@ def fit_batched(spec: schema.RunSpec, seeds: Sequence[int], device: str = "cpu",
     return training
 
 
+def train_dropping_diverged(train: Callable[[list[int]], T], seeds: Sequence[int]) -> tuple[T | None, dict[int, str]]:
+    """`train(seeds)` (fit_batched, train_batched, ...); the seeds of a batch that diverge are left
+    out and the others trained again, until a batch finishes. The engine couples no seeds, so a
+    seed's result does not depend on which others share its batch.
+
+    Returns train's result for the seeds that did not diverge (None if none is left) and, per
+    diverged seed, why.
+    """
+    diverged: dict[int, str] = {}
+    while True:
+        left = [seed for seed in seeds if seed not in diverged]
+        if not left:
+            return None, diverged
+        try:
+            return train(left), diverged
+        except TrainingDiverged as exc:
+            if not exc.seeds:
+                raise
+            diverged.update({seed: str(exc) for seed in exc.seeds})
+
+
 def _check_finite(values: np.ndarray, what: str, seeds: list[int], step: int) -> None:
     finite = np.isfinite(np.asarray(values, dtype=float).reshape(len(seeds), -1)).all(axis=1)
     if not finite.all():
         bad = [seed for seed, ok in zip(seeds, finite) if not ok]
-        raise TrainingDiverged(f"seeds {bad}: non-finite {what} (after {step} steps)")
+        raise TrainingDiverged(f"seeds {bad}: non-finite {what} (after {step} steps)", seeds=bad)
 
 
 def to_sb3_model(training: BatchedTraining, k: int, device: str = "cpu") -> OffPolicyAlgorithm:

@@ -37,6 +37,9 @@ from envs.registry import benchmark_names
 
 METHODS = ("sec-ddpg", "ddpg")
 ALGOS = ("ddpg", "td3", "sac")
+# sb3: one stable-baselines3 agent per process; batched: the seeds of one configuration as one
+# computation (hpo.batched: grid, ddpg/td3, no checkpoints or periodic evaluation)
+ENGINES = ("sb3", "batched")
 BOTH = frozenset(METHODS)
 SEC_ONLY = frozenset({"sec-ddpg"})
 ALL_ALGOS = frozenset(ALGOS)

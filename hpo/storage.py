@@ -426,6 +426,17 @@ def fail_trial(study: optuna.Study, trial: optuna.Trial | FrozenTrial, attrs: di
         return False
 
 
+def claim_waiting_trial(study: optuna.Study, trial: FrozenTrial) -> optuna.Trial | None:
+    """Take the queued `trial` as Study.ask takes the next queued one (WAITING -> RUNNING, which the
+    storage refuses where another process took or finished it first); None where it did."""
+    try:
+        if not study._storage.set_trial_state_values(trial._trial_id, state=TrialState.RUNNING):
+            return None
+    except optuna.exceptions.UpdateFinishedTrialError:
+        return None
+    return optuna.trial.Trial(study, trial._trial_id)
+
+
 def add_trial(study: optuna.Study, template: FrozenTrial) -> int:
     """Add `template` (e.g. a WAITING retry) to the study; returns its number (Study.add_trial does not)."""
     trial_id = study._storage.create_new_trial(study._study_id, template_trial=template)

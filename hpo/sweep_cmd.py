@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from hpo.schema import ENGINES
 from hpo.study_cmd import STORAGE_HELP, add_executor_options, add_worker_options, serve
 
 
@@ -68,6 +69,12 @@ def register(subparsers) -> None:
 
     for sub in (run, resume):
         add_executor_options(sub)
+        sub.add_argument("--engine", choices=ENGINES, help="sb3: one stable-baselines3 agent per cell; batched: "
+                         "a worker trains up to --batch-size cells of one configuration and method as one batch "
+                         "(grid, ddpg/td3, local executor); the sweep keeps it (default: the sweep's, for a new "
+                         "sweep sb3)")
+        sub.add_argument("--batch-size", type=int, metavar="K", help="with --engine batched: cells per batch "
+                         "(default: the sweep's, for a new sweep 8)")
     for sub in (run, resume, worker, status, listing):
         sub.add_argument("--storage", metavar="URL", help=STORAGE_HELP)
 
@@ -80,7 +87,8 @@ def run_run(args: argparse.Namespace) -> int:
                                        test_cases=args.testcases, storage_url=args.storage, root=args.root,
                                        allow_tuning_seeds=args.allow_tuning_seeds, executor=args.executor,
                                        scheduler=args.scheduler, progress=not args.no_progress,
-                                       create_only=args.create_only),
+                                       create_only=args.create_only, engine=args.engine,
+                                       batch_size=args.batch_size),
                        args.name, args.storage, kind="sweep", work="cells")
 
 
@@ -89,7 +97,8 @@ def run_resume(args: argparse.Namespace) -> int:
     from hpo.study_cmd import run_guarded
     return run_guarded(lambda: sweeps.resume(args.name, storage_url=args.storage, workers=args.workers,
                                           executor=args.executor, scheduler=args.scheduler,
-                                          progress=not args.no_progress),
+                                          progress=not args.no_progress, engine=args.engine,
+                                          batch_size=args.batch_size),
                        args.name, args.storage, kind="sweep", work="cells")
 
 

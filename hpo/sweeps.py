@@ -30,7 +30,7 @@ from hpo.studies.definition import MAX_SEED, StudyDefinition, describe_changes, 
 from hpo.executors import get_executor
 from hpo.studies.engine import SEED_POOL_ATTR, open_study, run as run_study, serve as serve_study, store_definition
 from hpo.studies.results import ranked_trials
-from hpo.studies.sweep_problem import SweepConfig, SweepProblem
+from hpo.studies.sweep_problem import SweepConfig, SweepProblem, check_engine
 
 DEFAULT_ROOT = Path("runs") / "sweeps"
 MAX_CELLS = 1_000_000
@@ -120,9 +120,11 @@ def run(*, config: str = "paper", benchmark: str | None = None, methods: list[st
         seeds: str | list[int], steps: int | None = None, workers: int = 1, name: str,
         test_cases: list[str] | None = None, storage_url: str | None = None, root: str | Path | None = None,
         allow_tuning_seeds: bool = False, executor: str = "local", scheduler: str | None = None,
-        progress: bool = True, create_only: bool = False) -> SweepStatus:
+        progress: bool = True, create_only: bool = False, engine: str | None = None,
+        batch_size: int | None = None) -> SweepStatus:
     """Create sweep `name` (or add new seeds to it) and train its cells that are not done
-    (`create_only`: only create and enqueue; `resume` or workers train them later)."""
+    (`create_only`: only create and enqueue; `resume` or workers train them later). `engine` and
+    `batch_size` (None: the sweep's, for a new one sb3 and 8) become the sweep's settings."""
     from envs.registry import get_benchmark
 
     name = storage.check_study_name(name)
@@ -166,10 +168,14 @@ def run(*, config: str = "paper", benchmark: str | None = None, methods: list[st
             raise InputError(f"{name!r} is a {stored.method} study, not a sweep; pick another --name")
         stored_seeds = list(stored.problem.seeds)
         root = Path(stored.problem.root)
+        engine = engine if engine is not None else stored.problem.engine
+        batch_size = batch_size if batch_size is not None else stored.problem.batch_size
+    settings = check_engine(engine or "sb3", batch_size if batch_size is not None else 8, benchmark, source.algo)
+    _check_executor(settings["engine"], executor)
     problem = SweepProblem(algo=source.algo, steps=steps, methods=tuple(methods),
                            seeds=tuple(dict.fromkeys([*stored_seeds, *seed_list])), configs=source.configs,
                            test_cases=tuple(cases), root=str(root.resolve()), source=config,
-                           tuning_seeds=source.tuning_seeds)
+                           tuning_seeds=source.tuning_seeds, **settings)
     cells = len(problem.configs) * len(problem.methods) * len(problem.seeds)
     if cells > MAX_CELLS:
         raise InputError(f"{cells} cells: at most {MAX_CELLS} per sweep")
@@ -190,6 +196,12 @@ def run(*, config: str = "paper", benchmark: str | None = None, methods: list[st
     return _run(url, name, executor=executor, scheduler=scheduler, progress=progress)
 
 
+def _check_executor(engine: str, executor: str) -> None:
+    if engine == "batched" and executor != "local":
+        raise InputError(f"--executor {executor}: engine batched trains a batch of cells in one worker process; "
+                         "use --executor local or --engine sb3")
+
+
 def _seed_text(seeds: list[int]) -> str:
     return ", ".join(map(str, seeds[:5])) + (f" and {len(seeds) - 5} more" if len(seeds) > 5 else "")
 
@@ -206,16 +218,24 @@ def enqueue_cells(study: optuna.Study, definition: StudyDefinition) -> int:
 
 
 def resume(name: str, *, storage_url: str | None = None, workers: int | None = None, executor: str = "local",
-           scheduler: str | None = None, progress: bool = True) -> SweepStatus:
-    """Continue a sweep: killed cells (stale) and failed ones (up to the retry cap) run again."""
+           scheduler: str | None = None, progress: bool = True, engine: str | None = None,
+           batch_size: int | None = None) -> SweepStatus:
+    """Continue a sweep: killed cells (stale) and failed ones (up to the retry cap) run again;
+    `workers`, `engine` and `batch_size` (None: as before) become the sweep's."""
     get_executor(executor, scheduler)
     url = storage.resolve_url(storage_url)
     study, definition = _open_sweep(url, name)
-    if workers is not None:
-        if workers < 1 or workers > 4096:
-            raise InputError(f"--workers {workers} must be in [1, 4096]")
-        store_definition(study, dataclasses.replace(definition, workers=workers), study.user_attrs.get("source"),
-                         {"workers": workers})
+    problem = definition.problem
+    settings = check_engine(engine if engine is not None else problem.engine,
+                            batch_size if batch_size is not None else problem.batch_size, definition.benchmark,
+                            problem.algo)
+    _check_executor(settings["engine"], executor)
+    if workers is not None and (workers < 1 or workers > 4096):
+        raise InputError(f"--workers {workers} must be in [1, 4096]")
+    changed = dataclasses.replace(definition, workers=workers if workers is not None else definition.workers,
+                                  problem=dataclasses.replace(problem, **settings))
+    if changed != definition:
+        store_definition(study, changed, study.user_attrs.get("source"), {"workers": changed.workers})
     latest = _latest_attempts(study)
     for trial in latest.values():
         if trial.state == TrialState.FAIL:
@@ -369,7 +389,9 @@ def status(name: str, *, storage_url: str | None = None) -> SweepStatus:
     done = [t for t in latest.values() if t.state == TrialState.COMPLETE and t.datetime_start and t.datetime_complete]
     rate = eta = None
     if done:
-        busy_s = sum((t.datetime_complete - t.datetime_start).total_seconds() for t in done)
+        # the cells of a batch (engine batched) share their batch's time
+        busy_s = sum((t.datetime_complete - t.datetime_start).total_seconds() / len(t.user_attrs.get(lease.BATCH_ATTR, [0]))
+                     for t in done)
         rate = 3600.0 * len(done) / max(busy_s, 1e-9) * definition.workers
         left = sum(t.state in (TrialState.RUNNING, TrialState.WAITING) for t in latest.values())
         eta = 3600.0 * left / rate if left else None

@@ -6,7 +6,7 @@ import argparse
 
 from envs.errors import InputError
 from envs.registry import benchmark_names
-from hpo.schema import ALGOS, METHODS, PAPER_STEPS, help_table
+from hpo.schema import ALGOS, ENGINES, METHODS, PAPER_STEPS, help_table
 
 
 def register(subparsers) -> None:
@@ -56,7 +56,6 @@ def register(subparsers) -> None:
     parser.set_defaults(func=run)
 
 
-ENGINES = ("sb3", "batched")
 # what the batched engine does not do (hpo.batched: one uninterrupted batch, no callbacks)
 SB3_ONLY_OPTIONS = {"resume": "--resume", "checkpoint_every": "--checkpoint-every", "eval_every": "--eval-every",
                     "eval_testcase": "--eval-testcase", "tensorboard": "--tensorboard"}

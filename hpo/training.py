@@ -15,7 +15,7 @@ import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -40,7 +40,13 @@ EVAL_COLUMNS = ("step", "mean_reward", "mean_reward_noise_free", "rms_error", "w
 
 
 class TrainingDiverged(FloatingPointError):
-    """The run produced a non-finite loss, action or reward; continuing would be meaningless."""
+    """The run produced a non-finite loss, action or reward; continuing would be meaningless.
+
+    `seeds`: the seeds of a batch that did (hpo.batched); empty for one run."""
+
+    def __init__(self, message: str, seeds: Sequence[int] = ()):
+        super().__init__(message)
+        self.seeds = list(seeds)
 
 
 @dataclass

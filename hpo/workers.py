@@ -28,18 +28,19 @@ import time
 import traceback
 import warnings
 from dataclasses import dataclass
-from typing import Callable, Iterator, Sequence
+from typing import Callable, Hashable, Iterator, Sequence
 
 import optuna
-from optuna.trial import TrialState
+from optuna.trial import FrozenTrial, TrialState
 
-from hpo import lease
+from hpo import lease, storage
 
 log = logging.getLogger(__name__)
 
 CODE_ERROR_EXIT = 3
 FINISHED = (TrialState.COMPLETE, TrialState.PRUNED)
 HALTED_ATTR = "halted"          # study user attr: why the study stopped on a code error (None when not)
+BATCH_ATTR = lease.BATCH_ATTR   # trial user attr: the numbers of the trials run as one batch with it
 ONE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 STOP_WAIT_S = 60.0              # how long the pool waits for stopped workers before killing them
 
@@ -239,74 +240,138 @@ def over_budget(study: optuna.Study, trial: optuna.Trial, budget: int) -> bool:
     return trial.number not in running[:max(slots, 0)]
 
 
-def run_trials(worker: Worker, study: optuna.Study, objective: Callable[[optuna.Trial], float], *,
-               budget: int, policy: lease.LeasePolicy, trial_seed: Callable[[int], int],
+class BatchObjective:
+    """An objective over several queued trials at once (sweep cells trained as one batch).
+
+    `group(trial)` says which queued trials may share a batch, `batch_size` how many at most;
+    `objective(trials)` returns each trial's value (NaN: that trial failed). What it raises
+    ends every trial of the batch alike (run_batch).
+    """
+
+    batch_size: int = 1
+
+    def group(self, trial: FrozenTrial) -> Hashable:
+        raise NotImplementedError
+
+    def __call__(self, trials: list[optuna.Trial]) -> list[float]:
+        raise NotImplementedError
+
+
+def claim_batch(study: optuna.Study, objective: BatchObjective) -> list[optuna.Trial]:
+    """Up to `batch_size` queued trials of one group: the group of the oldest queued trial, oldest
+    first. Each is claimed as Study.ask claims a queued trial, so no other process gets it; []
+    where other processes took them all first."""
+    waiting = study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
+    if not waiting:
+        return []
+    group = objective.group(waiting[0])
+    claimed = []
+    for frozen in waiting:
+        if len(claimed) == objective.batch_size:
+            break
+        if objective.group(frozen) == group:
+            trial = storage.claim_waiting_trial(study, frozen)
+            if trial is not None:
+                claimed.append(trial)
+    return claimed
+
+
+def run_trials(worker: Worker, study: optuna.Study, objective: Callable[[optuna.Trial], float] | BatchObjective,
+               *, budget: int, policy: lease.LeasePolicy, trial_seed: Callable[[int], int],
                signals: StopSignals | None = None, queued_only: bool = False) -> None:
     """Run trials of `study` until `budget` trials have finished, the study is halted or a stop
     signal arrives (`signals`: default the process's SIGTERM/SIGINT handlers).
     A trial without a `seed` user attr gets `trial_seed(trial.number)`. A new trial that turns out
     to exceed the budget (another worker took the last slot at the same moment) is given back:
-    failed with `given_back` set, before it ran anything."""
+    failed with `given_back` set, before it ran anything. A BatchObjective takes queued trials
+    only, a batch at a time (claim_batch), in this process."""
     signals = signals or worker.signals or StopSignals.install()
+    batched = isinstance(objective, BatchObjective)
     if worker.remote is not None:
+        if batched:
+            raise ValueError("a batch objective runs in its worker's process, not remotely")
         objective = functools.partial(worker.remote, objective)
     holder = lease.Holder.current(worker.index)
     while not signals.received:
         lease.reap_stale(study, policy)
-        if study.user_attrs.get(HALTED_ATTR) or not wants_work(study, budget, queued_only=queued_only):
+        if study.user_attrs.get(HALTED_ATTR) or not wants_work(study, budget, queued_only=queued_only or batched):
             return
-        with warnings.catch_warnings():
-            # optuna's note that its heartbeat expects Study.optimize: hpo.lease beats here instead
-            warnings.simplefilter("ignore", UserWarning)
-            trial = study.ask()
-        # a new trial where the queue emptied meanwhile (queued_only) or beyond the budget is not run
-        if not lease.was_queued(study, trial) and (queued_only or over_budget(study, trial, budget)):
-            lease.give_back(study, trial)
-            continue
+        if batched:
+            trials, run = claim_batch(study, objective), objective
+            if not trials:
+                continue
+        else:
+            with warnings.catch_warnings():
+                # optuna's note that its heartbeat expects Study.optimize: hpo.lease beats here instead
+                warnings.simplefilter("ignore", UserWarning)
+                trial = study.ask()
+            # a new trial where the queue emptied meanwhile (queued_only) or beyond the budget is not run
+            if not lease.was_queued(study, trial) and (queued_only or over_budget(study, trial, budget)):
+                lease.give_back(study, trial)
+                continue
+            trials, run = [trial], functools.partial(_one, objective)
         try:
-            run_trial(study, trial, objective, holder=holder, signals=signals, trial_seed=trial_seed, policy=policy)
+            run_batch(study, trials, run, holder=holder, signals=signals, trial_seed=trial_seed, policy=policy)
         except optuna.exceptions.UpdateFinishedTrialError:
             # another process failed the trial as stale while it ran (its holder looked dead, e.g.
             # a remote worker paused past the grace period) and re-queued it: the retry owns it now
-            log.warning("trial %d was failed by another process while it ran; its result is dropped", trial.number)
+            log.warning("trial %s was failed by another process while it ran; its result is dropped",
+                        ", ".join(str(t.number) for t in trials))
 
 
-def run_trial(study: optuna.Study, trial: optuna.Trial, objective: Callable[[optuna.Trial], float], *,
-              holder: lease.Holder, signals: StopSignals, trial_seed: Callable[[int], int],
-              policy: lease.LeasePolicy) -> None:
-    """Run `objective` on `trial` under a heartbeat and tell the outcome: COMPLETE (FAIL for a
-    NaN value), PRUNED, or FAIL with `fail_reason`. An interrupted trial and one that hit a code
-    error are re-queued and the exception re-raised; a code error also halts the study."""
-    for key, value in holder.attrs().items():
-        trial.set_user_attr(key, value)
-    if "seed" not in trial.user_attrs:
-        trial.set_user_attr("seed", trial_seed(trial.number))
+def _one(objective: Callable[[optuna.Trial], float], trials: list[optuna.Trial]) -> list[float]:
+    return [objective(trials[0])]
+
+
+def run_batch(study: optuna.Study, trials: list[optuna.Trial],
+              objective: Callable[[list[optuna.Trial]], list[float]], *, holder: lease.Holder,
+              signals: StopSignals, trial_seed: Callable[[int], int], policy: lease.LeasePolicy) -> None:
+    """Run `objective(trials)` under a heartbeat per trial and tell each trial its outcome:
+    COMPLETE with its value (FAIL for a NaN value); for what the objective raises, every trial
+    alike: PRUNED, or FAIL with `fail_reason`. Interrupted trials and those that hit a code error
+    are re-queued and the exception re-raised; a code error also halts the study. The trials of
+    a batch of several record each other's numbers (`batch`) and the batch's seconds."""
+    for trial in trials:
+        for key, value in holder.attrs().items():
+            trial.set_user_attr(key, value)
+        if "seed" not in trial.user_attrs:
+            trial.set_user_attr("seed", trial_seed(trial.number))
+        if len(trials) > 1:
+            trial.set_user_attr(BATCH_ATTR, [t.number for t in trials])
     start = (time.perf_counter(), time.process_time())
-    with lease.heartbeat(study, trial, policy.heartbeat_s):
+
+    def finish_all(state: TrialState, **attrs: str) -> list[optuna.trial.FrozenTrial]:
+        return [_finish(study, trial, start, state, **attrs) for trial in trials]
+
+    def requeue_all(finished: list[optuna.trial.FrozenTrial], reason: str) -> None:
+        for frozen in finished:
+            lease.requeue(study, frozen, policy=policy, reason=reason)
+
+    with contextlib.ExitStack() as beats:
+        for trial in trials:
+            beats.enter_context(lease.heartbeat(study, trial, policy.heartbeat_s))
         try:
             with signals.interruptible():
-                value = objective(trial)
+                values = objective(trials)
         except optuna.TrialPruned as exc:
-            _finish(study, trial, start, TrialState.PRUNED, prune_reason=str(exc))
+            finish_all(TrialState.PRUNED, prune_reason=str(exc))
         except KeyboardInterrupt:
             reason = f"interrupted by {signals.received or 'SIGINT'}"
-            lease.requeue(study, _finish(study, trial, start, TrialState.FAIL, fail_reason=reason),
-                          policy=policy, reason=reason)
+            requeue_all(finish_all(TrialState.FAIL, fail_reason=reason), reason)
             raise
         except optuna.exceptions.UpdateFinishedTrialError:
             raise
         except WorkLost as exc:
-            reason = str(exc)
-            lease.requeue(study, _finish(study, trial, start, TrialState.FAIL, fail_reason=reason),
-                          policy=policy, reason=reason)
+            requeue_all(finish_all(TrialState.FAIL, fail_reason=str(exc)), str(exc))
         except Exception as exc:
             error = f"{type(exc).__name__}: {exc}"
-            failed = _finish(study, trial, start, TrialState.FAIL, fail_reason=f"code error: {error}")
-            study.set_user_attr(HALTED_ATTR, f"trial {trial.number}: {error}")
-            lease.requeue(study, failed, policy=policy, reason="code error")
+            failed = finish_all(TrialState.FAIL, fail_reason=f"code error: {error}")
+            study.set_user_attr(HALTED_ATTR, f"trial {trials[0].number}: {error}")
+            requeue_all(failed, "code error")
             raise
         else:
-            _finish(study, trial, start, TrialState.COMPLETE, value=value)
+            for trial, value in zip(trials, values, strict=True):
+                _finish(study, trial, start, TrialState.COMPLETE, value=value)
 
 
 def _finish(study: optuna.Study, trial: optuna.Trial, start: tuple[float, float], state: TrialState,

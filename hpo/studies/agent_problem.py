@@ -1,5 +1,10 @@
 """Agent studies (method sec-ddpg / ddpg): a trial trains `seeds_per_trial` agents with the
-hyperparameters the sampler draws from the schema's table and scores them on the objective."""
+hyperparameters the sampler draws from the schema's table and scores them on the objective.
+
+`engine: batched` trains a trial's seeds as one batch (hpo.batched), then scores each seed as
+the sb3 engine does. The batch ends together, so nothing is reported before every seed is
+trained: learning-curve points within training (`evaluations` > 1) and the Wilcoxon pruner
+(which stops drawing seeds) are refused with it."""
 from __future__ import annotations
 
 import functools
@@ -19,7 +24,7 @@ from hpo.studies.problems import Problem, make_test_case
 
 @dataclass(frozen=True)
 class AgentProblem(Problem):
-    KEYS: ClassVar[list[str]] = ["algo", "budget_steps", "evaluations", "search", "fixed"]
+    KEYS: ClassVar[list[str]] = ["algo", "engine", "budget_steps", "evaluations", "search", "fixed"]
 
     method: str
     algo: str
@@ -27,6 +32,7 @@ class AgentProblem(Problem):
     evaluations: int = 1
     search: Any = "all"             # "all" (the paper's table) or a list of schema fields
     fixed: dict[str, Any] = field(default_factory=dict)
+    engine: str = "sb3"             # schema.ENGINES
 
     @classmethod
     def parse(cls, data: dict[str, Any], benchmark: str, method: str) -> AgentProblem:
@@ -37,6 +43,13 @@ class AgentProblem(Problem):
         evaluations = count("evaluations", data.get("evaluations", 1), 1)
         if evaluations > budget:
             raise InputError(f"evaluations = {evaluations} must be in [1, budget_steps = {budget}]")
+        engine = schema.check_choice("engine", data.get("engine", "sb3"), schema.ENGINES)
+        if engine == "batched":
+            from hpo.batched import check_supported
+            check_supported(benchmark, algo)
+            if evaluations > 1:
+                raise InputError(f"evaluations = {evaluations}: engine batched trains to the end without "
+                                 "intermediate evaluations; use evaluations 1 or engine sb3")
         search = data.get("search", "all")
         if search != "all":
             if not isinstance(search, list) or not all(isinstance(name, str) for name in search):
@@ -52,7 +65,7 @@ class AgentProblem(Problem):
                 raise InputError(f"search: {both[0]} is both searched and fixed")
         # the fixed values must make a valid config with the table's defaults for the rest
         schema.validate(fixed, method, algo)
-        problem = cls(method, algo, budget, evaluations, search, fixed)
+        problem = cls(method, algo, budget, evaluations, search, fixed, engine)
         if not problem.searched:
             raise InputError("search: empty search space (every searched field is fixed)")
         return problem
@@ -68,10 +81,17 @@ class AgentProblem(Problem):
 
     def to_dict(self) -> dict[str, Any]:
         return {"algo": self.algo, "budget_steps": self.budget_steps, "evaluations": self.evaluations,
-                "search": self.search, "fixed": self.fixed}
+                "search": self.search, "fixed": self.fixed, "engine": self.engine}
 
     def problem_signature(self) -> dict[str, Any]:
-        return {"algo": self.algo, "budget_steps": self.budget_steps, "evaluations": self.evaluations}
+        signature = {"algo": self.algo, "budget_steps": self.budget_steps, "evaluations": self.evaluations}
+        # the engine only where it is not the default, so studies made before the key keep their fingerprint
+        return signature if self.engine == "sb3" else {**signature, "engine": self.engine}
+
+    def check_pruner(self, pruner) -> None:
+        if self.engine == "batched" and pruner.axis == "seeds":
+            raise InputError(f"pruner.name = {pruner.name} stops a trial between seeds, but engine batched "
+                             "trains a trial's seeds at once; use another pruner or engine sb3")
 
     def search_signature(self) -> dict[str, str]:
         return {name: f"{schema.FIELDS[name].kind} {schema.FIELDS[name].range_text()}" for name in self.searched}
@@ -117,6 +137,22 @@ def _invert(param: schema.DerivedParam, target: float, base: float) -> float:
     return high
 
 
+def batch_models(spec: schema.RunSpec, seeds: list[int]):
+    """Train `seeds` of `spec` as one batch (hpo.batched); returns model(seed), the seed's SB3
+    model, which raises the seed's TrainingDiverged where it diverged (as hpo.training.train
+    would have)."""
+    from hpo import batched
+    from hpo.training import TrainingDiverged
+
+    training, diverged = batched.train_dropping_diverged(lambda left: batched.fit_batched(spec, left), seeds)
+
+    def model(seed: int):
+        if seed in diverged:
+            raise TrainingDiverged(diverged[seed], seeds=[seed])
+        return batched.to_sb3_model(training, training.seeds.index(seed))
+    return model
+
+
 class AgentObjective:
     """Train one agent per seed of the trial with the trial's config and score it on the test case
     (hpo.studies.objectives.score_seeds).
@@ -140,18 +176,28 @@ class AgentObjective:
         spec = schema.RunSpec(d.benchmark, p.method, p.algo, p.budget_steps, config)
         spend = Spend()
         curve = d.pruner.axis != "seeds" and len(d.objectives) == 1
+        seeds = d.seeds_of(trial.user_attrs["seed"])
 
-        def run_seed(k: int, seed: int) -> TestResult:
-            report = functools.partial(self._report, trial, spec, spend, offset=k * p.budget_steps) if curve else None
-            result = training.train(spec, seed=seed, progress=False, eval_callback=report,
-                                    eval_every=p.report_every if curve else None)
+        def score_trained(k: int, model) -> TestResult:
             spend.train_steps = (k + 1) * p.budget_steps
-            score = self._score(result.model, spec)
+            score = self._score(model, spec)
             if curve:      # the last point of the seed's learning curve
                 trial.report(getattr(score, d.objective.metric), (k + 1) * p.budget_steps)
             return score
 
-        return score_seeds(trial, d, d.seeds_of(trial.user_attrs["seed"]), run_seed, self.baseline, spend)
+        if p.engine == "batched":
+            trained = batch_models(spec, seeds)
+
+            def run_seed(k: int, seed: int) -> TestResult:
+                return score_trained(k, trained(seed))
+        else:
+            def run_seed(k: int, seed: int) -> TestResult:
+                report = functools.partial(self._report, trial, spec, spend, offset=k * p.budget_steps) if curve else None
+                result = training.train(spec, seed=seed, progress=False, eval_callback=report,
+                                        eval_every=p.report_every if curve else None)
+                return score_trained(k, result.model)
+
+        return score_seeds(trial, d, seeds, run_seed, self.baseline, spend)
 
     def baseline(self, seed: int) -> TestResult:
         """The baseline PI on the (seed-independent) objective test case, run once per process."""

@@ -1,0 +1,244 @@
+"""`engine: batched` for studies and sweeps: the same agents and metrics as the sb3 engine, the
+seeds of a trial or the cells of a sweep trained as one batch; divergence, kill -9 and resume;
+what the engine cannot do refused in one line. Tiny networks, a few hundred steps, grid only.
+
+Tolerance (FLOAT32 of tests/test_batched.py, atol 1e-6, rtol 1e-5): the engine trains the agent
+stable-baselines3 trains, op for op in float32; its whole-training test with K = 1 matches SB3's
+parameters within FLOAT32 (the actor's single-row rollout product may round differently in the
+last float32 bit). A metric is a smooth function of those parameters over a short closed-loop
+test case, so it inherits a difference of the same relative size; the same tolerance holds.
+"""
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from optuna.trial import TrialState
+
+from hpo import batched, storage, studies, sweeps, workers
+from hpo.studies.engine import store_definition
+from hpo.cli import main
+from hpo.runs import RunDirectory
+from hpo.training import TrainingDiverged
+
+pytestmark = pytest.mark.slow
+REPO = Path(__file__).resolve().parents[1]
+FLOAT32 = dict(atol=1e-6, rtol=1e-5)
+TINY = {"actor_layers": 1, "actor_neurons": 10, "critic_layers": 1, "critic_neurons": 16, "batch_size": 16,
+        "train_freq": 50, "episode_steps": 150, "learning_starts": 50}
+METHODS = ["sec-ddpg", "ddpg"]
+
+
+def url_of(tmp_path: Path) -> str:
+    return f"sqlite:///{tmp_path / 'engine.db'}"
+
+
+def run_file(tmp_path: Path) -> Path:
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump({"benchmark": "grid", "method": "sec-ddpg", "steps": 300, "config": TINY}))
+    return path
+
+
+def sweep(tmp_path: Path, name: str, engine: str, **extra) -> sweeps.SweepStatus:
+    return sweeps.run(config=str(run_file(tmp_path)), methods=METHODS, seeds="0-2", workers=1, name=name,
+                      test_cases=["steady-state"], storage_url=url_of(tmp_path), root=tmp_path / name,
+                      progress=False, engine=engine, **extra)
+
+
+def cell_trials(tmp_path: Path, name: str) -> dict[str, list]:
+    study = storage.load_study(storage.open_storage(url_of(tmp_path)), name)
+    cells: dict[str, list] = {}
+    for trial in study.get_trials():
+        cells.setdefault(trial.user_attrs["cell"]["key"], []).append(trial)
+    return cells
+
+
+def metrics(tmp_path: Path, name: str) -> dict[tuple[str, int], np.ndarray]:
+    """(method, seed) -> every steady-state metric of the done cells."""
+    cells = sweeps.results(name, storage_url=url_of(tmp_path)).cells
+    cells = cells[cells["state"] == "done"]
+    columns = sorted(c for c in cells.columns if c.startswith("steady-state:"))
+    return {(row["method"], row["seed"]): row[columns].to_numpy(float) for _, row in cells.iterrows()}
+
+
+def assert_same_metrics(actual: dict, expected: dict) -> None:
+    assert actual.keys() == expected.keys()
+    for key in expected:
+        np.testing.assert_allclose(actual[key], expected[key], err_msg=str(key), **FLOAT32)
+
+
+@pytest.fixture(scope="module")
+def two_sweeps(tmp_path_factory):
+    """The same sweep of 2 methods x 3 seeds, trained by each engine."""
+    tmp_path = tmp_path_factory.mktemp("sweeps")
+    sweep(tmp_path, "sb3", "sb3")
+    sweep(tmp_path, "bat", "batched")
+    return tmp_path
+
+
+# --- sweeps ---------------------------------------------------------------------------------------
+
+def test_a_batched_sweep_equals_the_sb3_sweep(two_sweeps):
+    tmp_path = two_sweeps
+    reference, together = metrics(tmp_path, "sb3"), metrics(tmp_path, "bat")
+    assert len(reference) == 6
+    assert_same_metrics(together, reference)
+    # the seeds of a method were one batch: one run directory per cell, each a batched run
+    for trials in cell_trials(tmp_path, "bat").values():
+        assert [t.state for t in trials] == [TrialState.COMPLETE]
+        trial = trials[0]
+        assert len(trial.user_attrs["batch"]) == 3
+        run = RunDirectory(trial.user_attrs["run_dir"])
+        assert run.status()["engine"] == "batched" and run.status()["batch_seeds"] == [0, 1, 2]
+        assert {"cell.json", "COMPLETE", "model.zip"} <= {p.name for p in run.path.iterdir()}
+    status = sweeps.status("bat", storage_url=url_of(tmp_path))
+    assert {m: c["done"] for m, c in status.counts.items()} == {"sec-ddpg": 3, "ddpg": 3}
+    # the engine is the sweep's setting, and the engine's agents are normal run directories
+    assert sweeps.status("bat", storage_url=url_of(tmp_path)).runs[0]["run_dir"]
+    result = main(["evaluate", "--agent", status.runs[0]["run_dir"], "--testcase", "steady-state"])
+    assert result == 0
+
+
+def test_diverged_seeds_fail_alone_and_the_rest_of_the_batch_is_trained_again(two_sweeps, tmp_path, monkeypatch):
+    real = batched.train_batched_into
+    batches = []
+
+    def seed_1_diverges(spec, seeds, run_dirs, **options):
+        batches.append(list(seeds))
+        if 1 in seeds:
+            raise TrainingDiverged("seeds [1]: non-finite loss (after 120 steps)", seeds=[1])
+        return real(spec, seeds, run_dirs, **options)
+
+    monkeypatch.setattr(batched, "train_batched_into", seed_1_diverges)
+    # the cells run in this process, where the stand-in applies
+    sweep(tmp_path, "d", "batched", create_only=True)
+    study, definition = studies.open_study(url_of(tmp_path), "d")
+    workers.run_trials(workers.Worker(0, 0), study, definition.problem.objective(definition),
+                       budget=definition.trials, policy=definition.lease, trial_seed=definition.trial_seed,
+                       queued_only=True, signals=workers.StopSignals())
+    assert batches == [[0, 1, 2], [0, 2]] * 2        # per method: the batch, then without seed 1
+    status = sweeps.status("d", storage_url=url_of(tmp_path))
+    failed = [r for r in status.runs if r["state"] == "failed"]
+    assert sorted((r["method"], r["seed"]) for r in failed) == [("ddpg", 1), ("sec-ddpg", 1)]
+    assert all(r["error"] == "TrainingDiverged: seeds [1]: non-finite loss (after 120 steps)" for r in failed)
+    expected = {key: value for key, value in metrics(two_sweeps, "sb3").items() if key[1] != 1}
+    assert_same_metrics(metrics(tmp_path, "d"), expected)
+
+
+def test_kill_9_mid_batch_then_resume_completes_each_cell_once(two_sweeps, tmp_path):
+    args = ["run", "--config", str(run_file(tmp_path)), "--methods", *METHODS, "--seeds", "0-2", "--workers", "1",
+            "--name", "k", "--testcases", "steady-state", "--root", str(tmp_path / "k"), "--no-progress",
+            "--engine", "batched", "--batch-size", "2"]
+    launcher = subprocess.Popen([sys.executable, "-m", "hpo.cli", "sweep", *args, "--storage", url_of(tmp_path)],
+                                cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                env={**os.environ, "PYTHONPATH": str(REPO)}, start_new_session=True)
+    deadline = time.monotonic() + 300
+    done = running = 0
+    # a batch done, the next one running: kill it there
+    while time.monotonic() < deadline and not (done >= 2 and running):
+        time.sleep(0.1)
+        if (tmp_path / "engine.db").exists() and storage.study_exists(url_of(tmp_path), "k"):
+            latest = [trials[-1] for trials in cell_trials(tmp_path, "k").values()]
+            done = sum(t.state == TrialState.COMPLETE for t in latest)
+            running = sum(t.state == TrialState.RUNNING and "batch" in t.user_attrs for t in latest)
+    os.killpg(launcher.pid, signal.SIGKILL)
+    launcher.communicate(timeout=30)
+    before = {key: trials[-1].number for key, trials in cell_trials(tmp_path, "k").items()
+              if trials[-1].state == TrialState.COMPLETE}
+    assert 2 <= len(before) < 6, "the kill came too late to test anything"
+
+    sweeps.resume("k", storage_url=url_of(tmp_path), progress=False)
+    cells = cell_trials(tmp_path, "k")
+    assert len(cells) == 6
+    for key, trials in cells.items():
+        assert [t.state for t in trials].count(TrialState.COMPLETE) == 1 and trials[-1].state == TrialState.COMPLETE
+        if key in before:
+            assert [t.number for t in trials] == [before[key]]      # nothing finished was trained again
+    assert_same_metrics(metrics(tmp_path, "k"), metrics(two_sweeps, "sb3"))
+
+
+# --- studies --------------------------------------------------------------------------------------
+
+def agent_study(tmp_path: Path, engine: str, **extra) -> Path:
+    data = {"benchmark": "grid", "method": "sec-ddpg", "engine": engine, "budget_steps": 300, "trials": 1,
+            "search": ["learning_rate", "gamma"], "fixed": TINY,
+            "objective": {"options": {"episodes": 1, "episode_steps": 100}, "seeds_per_trial": 3,
+                          "seed_pool": "0-9"},
+            "lease": {"heartbeat_s": 1, "grace_s": 5}, **extra}
+    path = tmp_path / f"{engine}.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def one_trial(tmp_path: Path, path: Path, name: str):
+    """Create study `name` of `path` with one enqueued trial and run it in this process."""
+    definition = studies.load_definition(path)
+    opened = storage.open_storage(url_of(tmp_path), create=True, **definition.lease.storage_options())
+    study = storage.create_study(opened, name, definition.directions)
+    store_definition(study, definition, str(path), {})
+    study.enqueue_trial({"learning_rate": 1e-3, "gamma": 0.9})
+    study, definition = studies.open_study(url_of(tmp_path), name)
+    workers.run_trials(workers.Worker(0, 0), study, definition.problem.objective(definition), budget=1,
+                       policy=definition.lease, trial_seed=definition.trial_seed, signals=workers.StopSignals())
+    return study.get_trials()[0]
+
+
+def test_a_batched_study_trial_stores_the_sb3_engines_per_seed_values(tmp_path):
+    reference = one_trial(tmp_path, agent_study(tmp_path, "sb3"), "sb3")
+    together = one_trial(tmp_path, agent_study(tmp_path, "batched"), "batched")
+    assert reference.state == together.state == TrialState.COMPLETE
+    assert together.user_attrs["seeds"] == reference.user_attrs["seeds"] and len(reference.user_attrs["seeds"]) == 3
+    for attr in ("seed_mean_reward", "seed_mean_reward_noise_free", "seed_rms_error"):
+        np.testing.assert_allclose(together.user_attrs[attr], reference.user_attrs[attr], err_msg=attr, **FLOAT32)
+    assert together.value == pytest.approx(reference.value, **{"abs": 1e-6, "rel": 1e-5})
+    # each seed's score is its learning curve's last point, at the same steps
+    assert together.intermediate_values.keys() == reference.intermediate_values.keys() == {300, 600, 900}
+    for attr in ("train_steps", "eval_steps"):
+        assert together.user_attrs[attr] == reference.user_attrs[attr]
+    # the engine is part of the fingerprint
+    fingerprints = [storage.load_study(storage.open_storage(url_of(tmp_path)), name).user_attrs["fingerprint"]
+                    for name in ("sb3", "batched")]
+    assert fingerprints[0] != fingerprints[1]
+
+
+# --- refusals -------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("extra, message", [
+    ({"evaluations": 2}, "evaluations = 2: engine batched trains to the end without intermediate evaluations"),
+    ({"pruner": {"name": "wilcoxon"}}, "pruner.name = wilcoxon stops a trial between seeds"),
+    ({"benchmark": "drive"}, "the batched engine trains benchmark grid only, got 'drive'"),
+    ({"algo": "sac"}, "the batched engine trains algo ddpg, td3 only, got 'sac'"),
+    ({"engine": "jax"}, "engine = 'jax' is not allowed"),
+])
+def test_a_study_the_engine_cannot_run_is_refused_in_one_line(tmp_path, capsys, extra, message):
+    path = agent_study(tmp_path, "batched")
+    data = yaml.safe_load(path.read_text())
+    if "benchmark" in extra or "algo" in extra:
+        data["fixed"] = {}
+    path.write_text(yaml.safe_dump({**data, **extra}))
+    assert main(["study", "launch", str(path), "--storage", url_of(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err, err
+    assert not (tmp_path / "engine.db").exists()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--benchmark", "drive", "--config", "paper", "--steps", "100"], "the batched engine trains benchmark grid only"),
+    (["--executor", "dask"], "--executor dask: engine batched trains a batch of cells in one worker process"),
+    (["--batch-size", "0"], "--batch-size = 0 must be an integer in [1, 4096]"),
+])
+def test_a_sweep_the_engine_cannot_run_is_refused_in_one_line(tmp_path, capsys, args, message):
+    argv = ["sweep", "run", "--name", "r", "--seeds", "0-1", "--storage", url_of(tmp_path), "--root",
+            str(tmp_path / "r"), "--engine", "batched", *args]
+    if "--config" not in args:
+        argv += ["--config", str(run_file(tmp_path))]
+    before = sorted(os.listdir(tmp_path))
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err, err
+    assert sorted(os.listdir(tmp_path)) == before
