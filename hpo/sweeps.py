@@ -170,7 +170,7 @@ def run(*, config: str = "paper", benchmark: str | None = None, methods: list[st
         root = Path(stored.problem.root)
         engine = engine if engine is not None else stored.problem.engine
         batch_size = batch_size if batch_size is not None else stored.problem.batch_size
-    settings = check_engine(engine or "sb3", batch_size if batch_size is not None else 8, benchmark, source.algo)
+    settings = check_engine(engine, batch_size, benchmark, source.algo)
     _check_executor(settings["engine"], executor)
     problem = SweepProblem(algo=source.algo, steps=steps, methods=tuple(methods),
                            seeds=tuple(dict.fromkeys([*stored_seeds, *seed_list])), configs=source.configs,
@@ -390,8 +390,8 @@ def status(name: str, *, storage_url: str | None = None) -> SweepStatus:
     rate = eta = None
     if done:
         # the cells of a batch (engine batched) share their batch's time
-        busy_s = sum((t.datetime_complete - t.datetime_start).total_seconds() / len(t.user_attrs.get(lease.BATCH_ATTR, [0]))
-                     for t in done)
+        busy_s = sum((t.datetime_complete - t.datetime_start).total_seconds()
+                     / len(t.user_attrs.get(lease.BATCH_ATTR, [t.number])) for t in done)
         rate = 3600.0 * len(done) / max(busy_s, 1e-9) * definition.workers
         left = sum(t.state in (TrialState.RUNNING, TrialState.WAITING) for t in latest.values())
         eta = 3600.0 * left / rate if left else None

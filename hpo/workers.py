@@ -6,7 +6,9 @@ trials of an Optuna study: it takes waiting trials (retries, enqueued ones) firs
 the budget of finished trials allows, records who runs each trial (hpo.lease.Holder) and its seed,
 and reaps stale trials before each one. The storage URL is all a worker needs, so the same target
 runs on other machines (`study worker`, `sweep worker`); a Worker with `remote` set runs the loop
-here and each objective elsewhere (the dask executor, hpo.dask_executor).
+here and each objective elsewhere (the dask executor, hpo.dask_executor). A BatchObjective (sweep
+cells trained as one batch) takes several queued trials at once (`claim_batch`), each with its own
+lease, and runs them in this process (`run_batch`, which also runs the single trials).
 
 Signals: the first SIGTERM or SIGINT ends the current trial as failed (re-queued with the same
 parameters) and the worker exits cleanly; outside a trial it only stops the loop.

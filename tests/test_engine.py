@@ -98,10 +98,10 @@ def test_a_batched_sweep_equals_the_sb3_sweep(two_sweeps):
         assert {"cell.json", "COMPLETE", "model.zip"} <= {p.name for p in run.path.iterdir()}
     status = sweeps.status("bat", storage_url=url_of(tmp_path))
     assert {m: c["done"] for m, c in status.counts.items()} == {"sec-ddpg": 3, "ddpg": 3}
-    # the engine is the sweep's setting, and the engine's agents are normal run directories
-    assert sweeps.status("bat", storage_url=url_of(tmp_path)).runs[0]["run_dir"]
-    result = main(["evaluate", "--agent", status.runs[0]["run_dir"], "--testcase", "steady-state"])
-    assert result == 0
+    # the sweep keeps its engine; its agents are normal run directories
+    _, definition = studies.open_study(url_of(tmp_path), "bat", read_only=True)
+    assert (definition.problem.engine, definition.problem.batch_size) == ("batched", 8)
+    assert main(["evaluate", "--agent", status.runs[0]["run_dir"], "--testcase", "steady-state"]) == 0
 
 
 def test_diverged_seeds_fail_alone_and_the_rest_of_the_batch_is_trained_again(two_sweeps, tmp_path, monkeypatch):
@@ -160,6 +160,9 @@ def test_kill_9_mid_batch_then_resume_completes_each_cell_once(two_sweeps, tmp_p
         if key in before:
             assert [t.number for t in trials] == [before[key]]      # nothing finished was trained again
     assert_same_metrics(metrics(tmp_path, "k"), metrics(two_sweeps, "sb3"))
+    # resume kept the sweep's engine
+    assert all(RunDirectory(trials[-1].user_attrs["run_dir"]).status()["engine"] == "batched"
+               for trials in cells.values())
 
 
 # --- studies --------------------------------------------------------------------------------------

@@ -160,6 +160,8 @@ class AgentObjective:
     With a learning-curve pruner (or none), seed k's evaluation at training step s is reported at
     step k * budget_steps + s, so every trial's intermediate values line up for the pruner; with a
     seed-axis pruner only the final score of each seed is reported (at the seed's index).
+    With engine batched the seeds are trained first, as one batch (batch_models), and then scored
+    in order; a learning curve then has only its last point per seed.
     """
 
     def __init__(self, definition):
@@ -192,7 +194,8 @@ class AgentObjective:
                 return score_trained(k, trained(seed))
         else:
             def run_seed(k: int, seed: int) -> TestResult:
-                report = functools.partial(self._report, trial, spec, spend, offset=k * p.budget_steps) if curve else None
+                report = functools.partial(self._report, trial, spec, spend,
+                                           offset=k * p.budget_steps) if curve else None
                 result = training.train(spec, seed=seed, progress=False, eval_callback=report,
                                         eval_every=p.report_every if curve else None)
                 return score_trained(k, result.model)

@@ -86,7 +86,7 @@ class SweepProblem(Problem):
                    seeds=tuple(int(s) for s in data["seeds"]), configs=tuple(configs),
                    test_cases=tuple(data["test_cases"]), root=str(data["root"]), source=str(data.get("source", "")),
                    tuning_seeds=tuple(int(s) for s in data.get("tuning_seeds") or ()),
-                   **check_engine(data.get("engine", "sb3"), data.get("batch_size", 8), benchmark, data["algo"]))
+                   **check_engine(data.get("engine"), data.get("batch_size"), benchmark, data["algo"]))
 
     @property
     def searched(self) -> list[str]:
@@ -150,16 +150,17 @@ class SweepProblem(Problem):
         return Path(self.root) / cell["config"] / f"{run_id(spec, cell['seed'])}-{cell['key'][:10]}"
 
 
+MAX_BATCH = 4096
+
+
 def check_engine(engine: Any, batch_size: Any, benchmark: str, algo: str) -> dict[str, Any]:
-    """A sweep's engine settings; InputError for what the engine cannot train."""
-    engine = schema.check_choice("--engine", engine, schema.ENGINES)
+    """A sweep's engine settings (None: the defaults); InputError for what the engine cannot train."""
+    engine = schema.check_choice("--engine", SweepProblem.engine if engine is None else engine, schema.ENGINES)
     if engine == "batched":
         from hpo.batched import check_supported
         check_supported(benchmark, algo)
-    return {"engine": engine, "batch_size": count("--batch-size", batch_size, 1, MAX_BATCH)}
-
-
-MAX_BATCH = 4096
+    batch_size = count("--batch-size", SweepProblem.batch_size if batch_size is None else batch_size, 1, MAX_BATCH)
+    return {"engine": engine, "batch_size": batch_size}
 
 
 def cell_key(spec: schema.RunSpec, seed: int) -> str:
