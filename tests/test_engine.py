@@ -130,13 +130,31 @@ def test_diverged_seeds_fail_alone_and_the_rest_of_the_batch_is_trained_again(tw
     assert_same_metrics(metrics(tmp_path, "d"), expected)
 
 
+def cli(tmp_path: Path, *args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "hpo.cli", "sweep", *args, "--storage", url_of(tmp_path)],
+                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": str(REPO)}, start_new_session=True)
+
+
+def test_two_resumes_at_once_claim_disjoint_batches(two_sweeps, tmp_path):
+    sweep(tmp_path, "c", "batched", create_only=True)
+    resumes = [cli(tmp_path, "resume", "c", "--no-progress") for _ in range(2)]
+    for process in resumes:
+        _, err = process.communicate(timeout=300)
+        assert process.returncode == 0, err
+    cells = cell_trials(tmp_path, "c")
+    assert len(cells) == 6
+    assert all([t.state for t in trials] == [TrialState.COMPLETE] for trials in cells.values())
+    # whichever worker claimed what, the batches partition the cells
+    batches = [tuple(t.user_attrs.get("batch", [t.number])) for trials in cells.values() for t in trials]
+    assert sorted(n for batch in set(batches) for n in batch) == sorted(t.number for t, in cells.values())
+    assert_same_metrics(metrics(tmp_path, "c"), metrics(two_sweeps, "sb3"))
+
+
 def test_kill_9_mid_batch_then_resume_completes_each_cell_once(two_sweeps, tmp_path):
-    args = ["run", "--config", str(run_file(tmp_path)), "--methods", *METHODS, "--seeds", "0-2", "--workers", "1",
-            "--name", "k", "--testcases", "steady-state", "--root", str(tmp_path / "k"), "--no-progress",
-            "--engine", "batched", "--batch-size", "2"]
-    launcher = subprocess.Popen([sys.executable, "-m", "hpo.cli", "sweep", *args, "--storage", url_of(tmp_path)],
-                                cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                env={**os.environ, "PYTHONPATH": str(REPO)}, start_new_session=True)
+    launcher = cli(tmp_path, "run", "--config", str(run_file(tmp_path)), "--methods", *METHODS, "--seeds", "0-2",
+                   "--workers", "1", "--name", "k", "--testcases", "steady-state", "--root", str(tmp_path / "k"),
+                   "--no-progress", "--engine", "batched", "--batch-size", "2")
     deadline = time.monotonic() + 300
     done = running = 0
     # a batch done, the next one running: kill it there
