@@ -342,8 +342,16 @@ def run_batch(study: optuna.Study, trials: list[optuna.Trial],
             trial.set_user_attr(BATCH_ATTR, [t.number for t in trials])
     start = (time.perf_counter(), time.process_time())
 
-    def finish_all(state: TrialState, **attrs: str) -> list[optuna.trial.FrozenTrial]:
-        return [_finish(study, trial, start, state, **attrs) for trial in trials]
+    def finish_all(state: TrialState, values: list[float] | None = None, **attrs: str) -> list[FrozenTrial]:
+        finished = []
+        for trial, value in zip(trials, values or [None] * len(trials), strict=True):
+            try:
+                finished.append(_finish(study, trial, start, state, value=value, **attrs))
+            except optuna.exceptions.UpdateFinishedTrialError:
+                # failed as stale by another process while it ran (run_trials): the retry owns it now
+                log.warning("trial %d was failed by another process while it ran; its result is dropped",
+                            trial.number)
+        return finished
 
     def requeue_all(finished: list[optuna.trial.FrozenTrial], reason: str) -> None:
         for frozen in finished:
@@ -372,8 +380,7 @@ def run_batch(study: optuna.Study, trials: list[optuna.Trial],
             requeue_all(failed, "code error")
             raise
         else:
-            for trial, value in zip(trials, values, strict=True):
-                _finish(study, trial, start, TrialState.COMPLETE, value=value)
+            finish_all(TrialState.COMPLETE, values)
 
 
 def _finish(study: optuna.Study, trial: optuna.Trial, start: tuple[float, float], state: TrialState,
