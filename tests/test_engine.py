@@ -227,6 +227,26 @@ def test_a_batched_study_trial_stores_the_sb3_engines_per_seed_values(tmp_path):
     assert fingerprints[0] != fingerprints[1]
 
 
+def test_a_diverged_seed_ends_a_batched_trial_as_it_ends_an_sb3_trial(tmp_path, monkeypatch):
+    """The trial is pruned with the reason at the first diverged seed; the seeds before it are scored."""
+    definition = studies.load_definition(agent_study(tmp_path, "batched"))
+    seeds = definition.seeds_of(definition.trial_seed(0))
+    real, batches = batched.fit_batched, []
+
+    def middle_seed_diverges(spec, left, **options):
+        batches.append(list(left))
+        if seeds[1] in left:
+            raise TrainingDiverged(f"seeds [{seeds[1]}]: non-finite reward (after 200 steps)", seeds=[seeds[1]])
+        return real(spec, left, **options)
+
+    monkeypatch.setattr(batched, "fit_batched", middle_seed_diverges)
+    trial = one_trial(tmp_path, agent_study(tmp_path, "batched"), "d")
+    assert batches == [seeds, [seeds[0], seeds[2]]]
+    assert trial.state == TrialState.PRUNED
+    assert trial.user_attrs["diverged"] == f"seed {seeds[1]}: seeds [{seeds[1]}]: non-finite reward (after 200 steps)"
+    assert trial.user_attrs["seeds"] == seeds and len(trial.user_attrs["seed_mean_reward"]) == 1
+
+
 # --- refusals -------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("extra, message", [
