@@ -85,10 +85,12 @@ def default_storage(out: Path) -> str:
     return f"sqlite:///{(out / 'sec_hpo.db').resolve()}"
 
 
-def check(scale: Scale, benchmarks: list[str], storage_url: str) -> None:
+def check(scale: Scale, benchmarks: list[str], storage_url: str, engine: str | None = None,
+          batch_size: int | None = None) -> None:
     """Every check of every benchmark's sweep before the first one trains."""
     from envs.registry import get_benchmark
     from hpo import schema, sweeps
+    from hpo.studies.sweep_problem import check_engine
 
     for benchmark in benchmarks:
         if benchmark not in scale.benchmarks:
@@ -104,6 +106,8 @@ def check(scale: Scale, benchmarks: list[str], storage_url: str) -> None:
         source = sweeps.resolve_config(entry.config, benchmark, list(entry.methods), storage_url)
         if source.benchmark not in (None, benchmark):
             raise InputError(f"{field}.config: {entry.config} is a {source.benchmark} configuration")
+        if engine is not None or batch_size is not None:
+            check_engine(engine, batch_size, benchmark, source.algo)
         names = get_benchmark(benchmark).test_case_names()
         for case in entry.test_cases:
             if case not in names:
@@ -112,8 +116,10 @@ def check(scale: Scale, benchmarks: list[str], storage_url: str) -> None:
 
 
 def reproduce(scale_name: str, benchmarks: list[str], out: str | Path, *, workers: int | None = None,
-              storage_url: str | None = None, progress: bool = True) -> dict[str, Path]:
-    """Sweep and report every benchmark of `benchmarks` at the scale; {benchmark: index.html}."""
+              storage_url: str | None = None, progress: bool = True, engine: str | None = None,
+              batch_size: int | None = None) -> dict[str, Path]:
+    """Sweep and report every benchmark of `benchmarks` at the scale; {benchmark: index.html}.
+    `engine` and `batch_size` are the sweeps' (hpo.sweeps.run; None: as stored, new sweeps sb3)."""
     from hpo import storage, sweeps
     from reports.report import build_report
 
@@ -124,7 +130,7 @@ def reproduce(scale_name: str, benchmarks: list[str], out: str | Path, *, worker
     if workers is not None and not 1 <= workers <= 4096:
         raise InputError(f"--workers {workers} must be in [1, 4096]")
     url = storage.resolve_url(storage_url) if storage_url else default_storage(out)
-    check(scale, benchmarks, url)
+    check(scale, benchmarks, url, engine, batch_size)
     out.mkdir(parents=True, exist_ok=True)
     reports = {}
     for j, benchmark in enumerate(benchmarks, 1):
@@ -138,7 +144,7 @@ def reproduce(scale_name: str, benchmarks: list[str], out: str | Path, *, worker
         status = sweeps.run(config=entry.config, benchmark=benchmark, methods=list(entry.methods),
                             seeds=entry.seeds, steps=entry.steps, workers=workers or scale.workers, name=name,
                             test_cases=list(entry.test_cases) or None, storage_url=url,
-                            root=out / "runs" / name, progress=progress)
+                            root=out / "runs" / name, progress=progress, engine=engine, batch_size=batch_size)
         print(_baseline_text(status.baseline) + "\n" + status.text(), flush=True)
         print(f"   3. report of {name} (re-evaluates the best agents from their saved models)", flush=True)
         reports[benchmark] = build_report(name, out / benchmark, storage_url=url)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from hpo.schema import ENGINES
 from hpo.study_cmd import STORAGE_HELP
 
 BANDS = ("std", "sem", "bootstrap")  # reports.curves.BANDS, without importing matplotlib for --help
@@ -39,6 +40,11 @@ def register(subparsers) -> None:
     paper.add_argument("--benchmark", default="grid", choices=("grid", "drive", "both"), help="benchmark(s)")
     paper.add_argument("--out", required=True, metavar="DIR", help="folder for the database, runs and reports")
     paper.add_argument("--workers", type=int, metavar="W", help="worker processes (default: the scale's)")
+    paper.add_argument("--engine", choices=ENGINES, help="the sweeps' training engine: sb3, or batched (grid only: "
+                       "up to --batch-size seeds of a method as one batch, see `sweep run --help`); default: as "
+                       "stored, a new sweep sb3")
+    paper.add_argument("--batch-size", type=int, metavar="K", help="with --engine batched: seeds per batch at most "
+                       "(default 8)")
     paper.add_argument("--storage", metavar="URL", help="database URL (default: sqlite:///OUT/sec_hpo.db)")
     paper.add_argument("--no-progress", action="store_true", help="no progress bar")
     paper.set_defaults(func=run_paper)
@@ -60,6 +66,7 @@ def run_paper(args: argparse.Namespace) -> int:
     _log_setup()
     benchmarks = ["grid", "drive"] if args.benchmark == "both" else [args.benchmark]
     reports = paper.reproduce(args.scale, benchmarks, Path(args.out), workers=args.workers,
-                              storage_url=args.storage, progress=not args.no_progress)
+                              storage_url=args.storage, progress=not args.no_progress, engine=args.engine,
+                              batch_size=args.batch_size)
     print("\n".join(f"{benchmark} report: {index}" for benchmark, index in reports.items()))
     return 0

@@ -216,3 +216,23 @@ def test_a_bad_scale_file_is_one_line_naming_the_field(tmp_path, monkeypatch, ca
     assert not out.exists()
     assert cli.main(["paper", "--scale", "demo", "--benchmark", "drive", "--out", str(out)]) == 2
     assert "scale demo has no drive entry" in capsys.readouterr().err and not out.exists()
+
+
+def test_paper_passes_its_engine_to_the_sweeps_and_refuses_what_the_engine_cannot_train(tmp_path, monkeypatch,
+                                                                                       capsys):
+    out = tmp_path / "out"
+    assert cli.main(["paper", "--scale", "demo", "--benchmark", "both", "--engine", "batched", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "batched engine trains benchmark grid only, got 'drive'" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()     # refused before the grid's sweep trained anything
+
+    seen = {}
+
+    def sweep_run(**kwargs):
+        seen.update(kwargs)
+        raise InputError("stop after the call")
+    monkeypatch.setattr(sweeps, "run", sweep_run)
+    assert cli.main(["paper", "--scale", "demo", "--engine", "batched", "--batch-size", "4", "--out", str(out)]) == 2
+    assert (seen["engine"], seen["batch_size"]) == ("batched", 4)
+    assert cli.main(["paper", "--scale", "demo", "--batch-size", "0", "--out", str(tmp_path / "o2")]) == 2
+    assert "--batch-size" in capsys.readouterr().err and not (tmp_path / "o2").exists()
