@@ -10,8 +10,6 @@ test case, so it inherits a difference of the same relative size; the same toler
 """
 import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -25,37 +23,17 @@ from hpo.studies.engine import store_definition
 from hpo.cli import main
 from hpo.runs import RunDirectory
 from hpo.training import TrainingDiverged
+from test_batched import FLOAT32
+from test_sweeps import TINY, cli, run_file, trials_per_cell, url_of
 
 pytestmark = pytest.mark.slow
-REPO = Path(__file__).resolve().parents[1]
-FLOAT32 = dict(atol=1e-6, rtol=1e-5)
-TINY = {"actor_layers": 1, "actor_neurons": 10, "critic_layers": 1, "critic_neurons": 16, "batch_size": 16,
-        "train_freq": 50, "episode_steps": 150, "learning_starts": 50}
 METHODS = ["sec-ddpg", "ddpg"]
-
-
-def url_of(tmp_path: Path) -> str:
-    return f"sqlite:///{tmp_path / 'engine.db'}"
-
-
-def run_file(tmp_path: Path) -> Path:
-    path = tmp_path / "tiny.yaml"
-    path.write_text(yaml.safe_dump({"benchmark": "grid", "method": "sec-ddpg", "steps": 300, "config": TINY}))
-    return path
 
 
 def sweep(tmp_path: Path, name: str, engine: str, **extra) -> sweeps.SweepStatus:
     return sweeps.run(config=str(run_file(tmp_path)), methods=METHODS, seeds="0-2", workers=1, name=name,
                       test_cases=["steady-state"], storage_url=url_of(tmp_path), root=tmp_path / name,
                       progress=False, engine=engine, **extra)
-
-
-def cell_trials(tmp_path: Path, name: str) -> dict[str, list]:
-    study = storage.load_study(storage.open_storage(url_of(tmp_path)), name)
-    cells: dict[str, list] = {}
-    for trial in study.get_trials():
-        cells.setdefault(trial.user_attrs["cell"]["key"], []).append(trial)
-    return cells
 
 
 def metrics(tmp_path: Path, name: str) -> dict[tuple[str, int], np.ndarray]:
@@ -89,7 +67,7 @@ def test_a_batched_sweep_equals_the_sb3_sweep(two_sweeps):
     assert len(reference) == 6
     assert_same_metrics(together, reference)
     # the seeds of a method were one batch: one run directory per cell, each a batched run
-    for trials in cell_trials(tmp_path, "bat").values():
+    for trials in trials_per_cell(tmp_path, "bat").values():
         assert [t.state for t in trials] == [TrialState.COMPLETE]
         trial = trials[0]
         assert len(trial.user_attrs["batch"]) == 3
@@ -130,19 +108,13 @@ def test_diverged_seeds_fail_alone_and_the_rest_of_the_batch_is_trained_again(tw
     assert_same_metrics(metrics(tmp_path, "d"), expected)
 
 
-def cli(tmp_path: Path, *args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "hpo.cli", "sweep", *args, "--storage", url_of(tmp_path)],
-                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONPATH": str(REPO)}, start_new_session=True)
-
-
 def test_two_resumes_at_once_claim_disjoint_batches(two_sweeps, tmp_path):
     sweep(tmp_path, "c", "batched", create_only=True)
     resumes = [cli(tmp_path, "resume", "c", "--no-progress") for _ in range(2)]
     for process in resumes:
         _, err = process.communicate(timeout=300)
         assert process.returncode == 0, err
-    cells = cell_trials(tmp_path, "c")
+    cells = trials_per_cell(tmp_path, "c")
     assert len(cells) == 6
     assert all([t.state for t in trials] == [TrialState.COMPLETE] for trials in cells.values())
     # whichever worker claimed what, the batches partition the cells
@@ -160,18 +132,18 @@ def test_kill_9_mid_batch_then_resume_completes_each_cell_once(two_sweeps, tmp_p
     # a batch done, the next one running: kill it there
     while time.monotonic() < deadline and not (done >= 2 and running):
         time.sleep(0.1)
-        if (tmp_path / "engine.db").exists() and storage.study_exists(url_of(tmp_path), "k"):
-            latest = [trials[-1] for trials in cell_trials(tmp_path, "k").values()]
+        if (tmp_path / "sweeps.db").exists() and storage.study_exists(url_of(tmp_path), "k"):
+            latest = [trials[-1] for trials in trials_per_cell(tmp_path, "k").values()]
             done = sum(t.state == TrialState.COMPLETE for t in latest)
             running = sum(t.state == TrialState.RUNNING and "batch" in t.user_attrs for t in latest)
     os.killpg(launcher.pid, signal.SIGKILL)
     launcher.communicate(timeout=30)
-    before = {key: trials[-1].number for key, trials in cell_trials(tmp_path, "k").items()
+    before = {key: trials[-1].number for key, trials in trials_per_cell(tmp_path, "k").items()
               if trials[-1].state == TrialState.COMPLETE}
     assert 2 <= len(before) < 6, "the kill came too late to test anything"
 
     sweeps.resume("k", storage_url=url_of(tmp_path), progress=False)
-    cells = cell_trials(tmp_path, "k")
+    cells = trials_per_cell(tmp_path, "k")
     assert len(cells) == 6
     for key, trials in cells.items():
         assert [t.state for t in trials].count(TrialState.COMPLETE) == 1 and trials[-1].state == TrialState.COMPLETE
@@ -265,7 +237,7 @@ def test_a_study_the_engine_cannot_run_is_refused_in_one_line(tmp_path, capsys, 
     assert main(["study", "launch", str(path), "--storage", url_of(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and message in err, err
-    assert not (tmp_path / "engine.db").exists()
+    assert not (tmp_path / "sweeps.db").exists()
 
 
 @pytest.mark.parametrize("args, message", [
