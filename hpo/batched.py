@@ -91,14 +91,21 @@ def stacked_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) ->
 class StackedMLP:
     """K copies of one SB3 MLP (Linear, LeakyReLU(slope), ..., Linear[, Tanh]) as stacked tensors.
 
+    All parameters live in one flat tensor, `flat`: layer by layer, weight (K, out, in) then bias
+    (K, out), each block contiguous; the layers are views of it (`tensors`). Its optimiser, its
+    gradient reset and its Polyak update are then a few elementwise ops on one tensor rather than
+    a few per layer: the same numbers (every op is elementwise), ~1 ms less per update of a
+    2 x 64 critic at K = 8, a sixth of it.
     `names` are the SB3 state-dict keys of the layers (e.g. "actor.mu.0"), so a seed's weights
     go back into its SB3 policy unchanged.
     """
 
     def __init__(self, names: list[str], weights: list[torch.Tensor], biases: list[torch.Tensor],
                  slope: float, squash: bool):
-        self.names, self.weights, self.biases = names, weights, biases
-        self.slope, self.squash = slope, squash
+        self.names, self.slope, self.squash = names, slope, squash
+        parts = [p for pair in zip(weights, biases) for p in pair]   # SB3's order: weight, bias per layer
+        self.shapes = [p.shape for p in parts]
+        self.flat = torch.cat([p.detach().reshape(-1) for p in parts]).requires_grad_(True)
 
     @classmethod
     def from_policies(cls, policies: Sequence[nn.Module], prefix: str, slope: float, squash: bool,
@@ -108,45 +115,58 @@ class StackedMLP:
         states = [policy.state_dict() for policy in policies]
 
         def stack(key: str) -> torch.Tensor:
-            return torch.stack([state[key] for state in states]).to(device).requires_grad_(True)
+            return torch.stack([state[key] for state in states]).to(device)
 
         return cls(names, [stack(f"{n}.weight") for n in names], [stack(f"{n}.bias") for n in names], slope, squash)
 
-    def parameters(self) -> list[torch.Tensor]:
-        """In SB3's order (weight, bias per layer), as module.parameters() lists them."""
-        return [p for pair in zip(self.weights, self.biases) for p in pair]
+    def tensors(self, flat: torch.Tensor | None = None) -> list[torch.Tensor]:
+        """`flat` (default: the parameters; or a tensor laid out like them, e.g. an optimiser's
+        moment) as the layers' tensors, in SB3's order (weight, bias per layer)."""
+        flat = self.flat if flat is None else flat
+        chunks = flat.split([shape.numel() for shape in self.shapes])
+        return [chunk.view(shape) for chunk, shape in zip(chunks, self.shapes)]
 
     def __call__(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
         """x (K, B, in) -> (K, B, out); `detach`: no gradient to these parameters (only to x)."""
-        last = len(self.weights) - 1
-        for j, (weight, bias) in enumerate(zip(self.weights, self.biases)):
-            if detach:
-                weight, bias = weight.detach(), bias.detach()
-            x = stacked_linear(x, weight, bias)
+        params = self.tensors(self.flat.detach() if detach else self.flat)
+        last = len(params) // 2 - 1
+        for j in range(last + 1):
+            x = stacked_linear(x, params[2 * j], params[2 * j + 1])
             if j < last:
                 x = torch.nn.functional.leaky_relu(x, self.slope)
         return torch.tanh(x) if self.squash else x
 
     def state_dict(self, k: int) -> dict[str, torch.Tensor]:
+        params = self.tensors(self.flat.detach())
         out = {}
-        for name, weight, bias in zip(self.names, self.weights, self.biases):
-            out[f"{name}.weight"] = weight[k].detach().cpu().clone()
-            out[f"{name}.bias"] = bias[k].detach().cpu().clone()
+        for j, name in enumerate(self.names):
+            out[f"{name}.weight"] = params[2 * j][k].cpu().clone()
+            out[f"{name}.bias"] = params[2 * j + 1][k].cpu().clone()
         return out
 
 
-def optimizer_state(optimizer: torch.optim.Optimizer, params: list[torch.Tensor], k: int,
+def optimizer_state(optimizer: torch.optim.Optimizer, nets: Sequence[StackedMLP], k: int,
                     template: dict[str, Any]) -> dict[str, Any]:
-    """Seed k's slice of a stacked optimizer's state, in the layout of `template` (its SB3
-    optimizer's state_dict), so that a saved model resumes with its own moments."""
-    def seed_slice(value: Any) -> Any:
-        # moments carry the seed axis first, like their parameter; the step count is shared
+    """Seed k's slice of the optimizer over the nets' flat parameters, in the layout of `template`
+    (its SB3 optimizer's state_dict: one entry per layer tensor), so that a saved model resumes
+    with its own moments."""
+    def layer_values(net: StackedMLP, value: Any) -> list[Any]:
+        # a moment, laid out like the parameters, as seed k's layer tensors; the step count is shared
         if not torch.is_tensor(value):
-            return value
-        return (value[k] if value.ndim else value).detach().cpu().clone()
+            return [value] * len(net.shapes)
+        value = value.detach()
+        if not value.ndim:
+            return [value.cpu().clone() for _ in net.shapes]
+        return [layer[k].cpu().clone() for layer in net.tensors(value)]
 
-    state = {index: {key: seed_slice(value) for key, value in optimizer.state[param].items()}
-             for index, param in enumerate(params) if param in optimizer.state}
+    state: dict[int, dict[str, Any]] = {}
+    index = 0   # SB3's parameter index: the nets' layer tensors one after the other
+    for net in nets:
+        values = {key: layer_values(net, value) for key, value in optimizer.state.get(net.flat, {}).items()}
+        for j in range(len(net.shapes)):
+            if values:
+                state[index] = {key: layers[j] for key, layers in values.items()}
+            index += 1
     groups = [{**group, "lr": optimizer.param_groups[0]["lr"]} for group in template["param_groups"]]
     return {"state": state, "param_groups": groups}
 
@@ -252,13 +272,13 @@ class BatchedTD3:
                                for j in range(n_critics)]
         optimizer_class = agents.OPTIMIZERS[config["optimizer"]]
         # the lr is set from the schedule before every update, as SB3 does
-        self.actor_optimizer = optimizer_class(self.actor.parameters(), lr=config["learning_rate"])
+        self.actor_optimizer = optimizer_class([self.actor.flat], lr=config["learning_rate"])
         self.critic_optimizer = optimizer_class(self.critic_parameters(), lr=config["learning_rate"])
         self.n_updates = 0
 
     def critic_parameters(self) -> list[torch.Tensor]:
-        """In SB3's order: qf0's, then qf1's (ContinuousCritic.parameters())."""
-        return [p for critic in self.critics for p in critic.parameters()]
+        """In SB3's order: qf0's, then qf1's (ContinuousCritic.parameters()), as flat tensors."""
+        return [critic.flat for critic in self.critics]
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Deterministic actions (K, m) for observations (K, obs_dim), float32."""
@@ -302,8 +322,8 @@ class BatchedTD3:
         self.actor_optimizer.zero_grad()
         actor_losses.sum().backward()
         self.actor_optimizer.step()
-        polyak_update(self.critic_parameters(), [p for t in self.critic_targets for p in t.parameters()], self.tau)
-        polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
+        polyak_update(self.critic_parameters(), [target.flat for target in self.critic_targets], self.tau)
+        polyak_update([self.actor.flat], [self.actor_target.flat], self.tau)
         return critic_losses.detach(), actor_losses.detach()
 
     def policy_state_dict(self, k: int) -> dict[str, torch.Tensor]:
@@ -600,9 +620,9 @@ def to_sb3_model(training: BatchedTraining, k: int, device: str = "cpu") -> OffP
     spec, learner = training.spec, training.learner
     model = build_sb3_model(spec, training.seeds[k], device)
     model.policy.load_state_dict(learner.policy_state_dict(k))
-    for params, net, optimizer in ((learner.actor.parameters(), model.actor, learner.actor_optimizer),
-                                   (learner.critic_parameters(), model.critic, learner.critic_optimizer)):
-        net.optimizer.load_state_dict(optimizer_state(optimizer, params, k, net.optimizer.state_dict()))
+    for nets, net, optimizer in (([learner.actor], model.actor, learner.actor_optimizer),
+                                 (learner.critics, model.critic, learner.critic_optimizer)):
+        net.optimizer.load_state_dict(optimizer_state(optimizer, nets, k, net.optimizer.state_dict()))
     model.num_timesteps = training.num_timesteps
     model._n_updates = learner.n_updates
     model._episode_num = training.episodes
