@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import sys
 import time
 import warnings
@@ -235,6 +236,25 @@ def find_sec_wrapper(env: gym.Env) -> SecWrapper | None:
 def training_env(spec: RunSpec) -> gym.Env:
     """The run's training env under the divergence guard."""
     return DivergenceGuard(agents.make_training_env(spec.benchmark, spec.config, spec.method, spec.steps))
+
+
+DEVICE_ENV = "SEC_HPO_DEVICE"
+
+
+def worker_device() -> str:
+    """The torch device that study and sweep workers train on: $SEC_HPO_DEVICE (cpu, cuda,
+    cuda:N; default cpu), checked. `--device` of `sec-hpo study|sweep|paper` sets it for the
+    workers a command starts (they inherit it); a cluster's workers set it in their environment,
+    so CPU and GPU nodes can serve one study."""
+    return check_device(os.environ.get(DEVICE_ENV) or "cpu")
+
+
+def use_device(device: str | None) -> str:
+    """`device` (checked) for the workers this process starts; None: $SEC_HPO_DEVICE or cpu.
+    A bad device fails here, once, rather than in every trial."""
+    if device is not None:
+        os.environ[DEVICE_ENV] = check_device(device)
+    return worker_device()
 
 
 def check_device(device: str) -> str:

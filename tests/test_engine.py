@@ -21,8 +21,8 @@ from optuna.trial import TrialState
 from hpo import batched, storage, studies, sweeps, workers
 from hpo.studies.engine import store_definition
 from hpo.cli import main
-from hpo.runs import RunDirectory
-from hpo.training import TrainingDiverged
+from hpo.runs import RunDirectory, read_run_record
+from hpo.training import DEVICE_ENV, TrainingDiverged
 from test_batched import FLOAT32
 from test_sweeps import TINY, cli, run_file, trials_per_cell, url_of
 
@@ -217,6 +217,43 @@ def test_a_diverged_seed_ends_a_batched_trial_as_it_ends_an_sb3_trial(tmp_path, 
     assert trial.state == TrialState.PRUNED
     assert trial.user_attrs["diverged"] == f"seed {seeds[1]}: seeds [{seeds[1]}]: non-finite reward (after 200 steps)"
     assert trial.user_attrs["seeds"] == seeds and len(trial.user_attrs["seed_mean_reward"]) == 1
+
+
+# --- the workers' device -----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("engine", ["sb3", "batched"])
+def test_sweep_workers_train_on_the_device_given(tmp_path, monkeypatch, engine):
+    # "cpu:0" is a device this machine has that differs from the default "cpu" in the run record;
+    # --device sets DEVICE_ENV in this process (the workers inherit it): restored after the test
+    monkeypatch.setenv(DEVICE_ENV, "cpu")
+    argv = ["sweep", "run", "--config", str(run_file(tmp_path)), "--methods", "ddpg", "--seeds", "0", "--name", "d",
+            "--testcases", "steady-state", "--storage", url_of(tmp_path), "--root", str(tmp_path / "d"),
+            "--workers", "1", "--no-progress", "--engine", engine, "--device", "cpu:0"]
+    assert main(argv) == 0
+    [trials] = trials_per_cell(tmp_path, "d").values()
+    assert [t.state for t in trials] == [TrialState.COMPLETE]
+    assert read_run_record(trials[0].user_attrs["run_dir"]).device == "cpu:0"
+
+
+@pytest.mark.parametrize("argv", [["sweep", "run", "--name", "d", "--seeds", "0"], ["sweep", "worker", "d"],
+                                  ["study", "launch", "x.yaml"], ["study", "worker", "x"],
+                                  ["paper", "--scale", "demo", "--out", "p"]])
+@pytest.mark.parametrize("device, message", [
+    ("tpu", "device = 'tpu' is not allowed; use cpu, cuda or cuda:N"),
+    ("cuda:99", "device = 'cuda:99': "),
+])
+def test_a_bad_device_is_refused_in_one_line_before_anything_is_written(tmp_path, capsys, monkeypatch, argv,
+                                                                        device, message):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv(DEVICE_ENV, device)       # from the environment, as a cluster's worker has it
+    assert main(argv + ["--storage", url_of(tmp_path)] * (argv[0] != "paper")) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err, err
+    monkeypatch.delenv(DEVICE_ENV)
+    assert main(argv + ["--device", device] + ["--storage", url_of(tmp_path)] * (argv[0] != "paper")) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err, err
+    assert os.listdir(tmp_path) == []
 
 
 # --- refusals -------------------------------------------------------------------------------------

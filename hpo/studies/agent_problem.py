@@ -142,9 +142,10 @@ def batch_models(spec: schema.RunSpec, seeds: list[int]):
     model, which raises the seed's TrainingDiverged where it diverged (as hpo.training.train
     would have)."""
     from hpo import batched
-    from hpo.training import TrainingDiverged
+    from hpo.training import TrainingDiverged, worker_device
 
-    training, diverged = batched.train_dropping_diverged(lambda left: batched.fit_batched(spec, left), seeds)
+    device = worker_device()
+    training, diverged = batched.train_dropping_diverged(lambda left: batched.fit_batched(spec, left, device), seeds)
 
     def model(seed: int):
         if seed in diverged:
@@ -197,6 +198,7 @@ class AgentObjective:
                 report = functools.partial(self._report, trial, spec, spend,
                                            offset=k * p.budget_steps) if curve else None
                 result = training.train(spec, seed=seed, progress=False, eval_callback=report,
+                                        device=training.worker_device(),
                                         eval_every=p.report_every if curve else None)
                 return score_trained(k, result.model)
 

@@ -202,7 +202,7 @@ class CellObjective:
                               p.config(cell["config"], cell["method"]))
 
     def _train_and_score(self, trial: optuna.Trial, cell: dict[str, Any], final: Path) -> dict[str, Any]:
-        from hpo.training import train
+        from hpo.training import train, worker_device
 
         spec = self.spec(cell)
         partial = partial_dir(final)
@@ -210,7 +210,7 @@ class CellObjective:
         every = max(1, spec.steps // 20)
         start = time.perf_counter()
         trained = train(spec, seed=cell["seed"], out_dir=partial, resume=True, progress=False,
-                        eval_callback=lambda model, step: trial.set_user_attr("progress_steps", step),
+                        device=worker_device(), eval_callback=lambda model, step: trial.set_user_attr("progress_steps", step),
                         eval_every=every)
         return self._score_and_store(trained.model, spec, cell, final, time.perf_counter() - start,
                                      trained.steps_per_s)
@@ -272,9 +272,10 @@ class BatchedCellObjective(CellObjective, BatchObjective):
         from hpo import batched
         from hpo.evaluation import load_agent
         from hpo.runs import RunDirectory
-        from hpo.training import TrainingDiverged
+        from hpo.training import TrainingDiverged, worker_device
 
         spec = self.spec(cells[0])
+        device = worker_device()
         partials = {cell["seed"]: partial_dir(final) for cell, final in zip(cells, finals)}
 
         def train(seeds: list[int]) -> float:
@@ -283,7 +284,7 @@ class BatchedCellObjective(CellObjective, BatchObjective):
                 shutil.rmtree(partials[seed], ignore_errors=True)
                 partials[seed].parent.mkdir(parents=True, exist_ok=True)
             start = time.perf_counter()
-            batched.train_batched_into(spec, seeds, [partials[seed] for seed in seeds], progress=False)
+            batched.train_batched_into(spec, seeds, [partials[seed] for seed in seeds], progress=False, device=device)
             return time.perf_counter() - start
 
         try:
