@@ -20,7 +20,8 @@ seeds at once (issue 12). Seed k is the agent SB3 trains with seed k:
   * the SEC penalty schedule kappa(k) on the global step k (as hpo.training.SecSchedule).
 
 Stacking: a layer is W (K, out, in) and b (K, out); products over the seed axis are batched
-matmuls (`stacked_linear`). The optimisers are torch.optim's over the stacked tensors: Adam,
+matmuls (`stacked_linear`); a network's layers are views of one flat tensor, and its forward is
+one autograd node whose backward is autograd's op for op (`_StackedMLPFunction`). The optimisers are torch.optim's over the stacked tensors: Adam,
 RMSprop and SGD are elementwise with a step count common to all seeds (every seed updates at
 the same steps), so one optimiser over stacked tensors is K independent optimisers. Losses are
 summed over seeds; the gradient of the sum with respect to seed k's parameters is seed k's own.
@@ -62,30 +63,72 @@ T = TypeVar("T")
 
 # --- stacked networks ----------------------------------------------------------------------------
 
-class _ContiguousGrad(torch.autograd.Function):
-    """Identity whose backward hands on a contiguous gradient (the values unchanged)."""
-
-    @staticmethod
-    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
-        return x.view_as(x)
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
-        return grad.contiguous()
-
-
 def stacked_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     """nn.Linear for each seed: x (K, B, in), weight (K, out, in), bias (K, out) -> (K, B, out).
 
     A layer with one output is computed as W x^T: that is the product order torch's nn.Linear
     takes for one output on the CPU, so seed k's numbers do not depend on K and equal SB3's
-    (measured bit for bit; the other order rounds differently). Its input gradient comes back
-    transposed, and the strided elementwise backward kernels below it cost ~15 % of an update
-    (2 x 64 critic): hence _ContiguousGrad.
+    (measured bit for bit; the other order rounds differently).
     """
     if weight.shape[1] == 1:
-        return torch.baddbmm(bias[:, :, None], weight, _ContiguousGrad.apply(x).transpose(1, 2)).transpose(1, 2)
+        return torch.baddbmm(bias[:, :, None], weight, x.transpose(1, 2)).transpose(1, 2)
     return torch.baddbmm(bias[:, None, :], x, weight.transpose(1, 2))
+
+
+class _StackedMLPFunction(torch.autograd.Function):
+    """A StackedMLP's forward as one autograd node.
+
+    Its backward is what autograd runs through stacked_linear, leaky_relu and tanh, op for op:
+    the same kernels on the same operands in the same order (baddbmm's input and weight
+    gradients as bmm products, the bias gradient as the sum over the batch, aten's
+    leaky_relu_backward and tanh_backward), so the same float32 numbers, with a dozen graph nodes
+    fewer per call (~25 % of an update, 2 x 64 critic, K = 8). One exception, also exact: a
+    one-output layer's input gradient is the outer product g W, whose every element is a single
+    product, rather than (W^T g^T)^T, which would need a transposing copy.
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, flat: torch.Tensor, net: "StackedMLP") -> torch.Tensor:
+        params = net.tensors(flat)
+        last = len(params) // 2 - 1
+        saved = [x]   # per layer: its input, then (hidden layers) its pre-activation
+        for j in range(last + 1):
+            h = stacked_linear(x, params[2 * j], params[2 * j + 1])
+            if j < last:
+                x = torch.nn.functional.leaky_relu(h, net.slope)
+                saved += [h, x]
+        out = torch.tanh(h) if net.squash else h
+        ctx.net = net
+        ctx.save_for_backward(flat, out if net.squash else None, *saved)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, None]:
+        flat, out, *saved = ctx.saved_tensors
+        net = ctx.net
+        need_x, need_flat = ctx.needs_input_grad[:2]
+        params = net.tensors(flat)
+        g = torch.ops.aten.tanh_backward(grad, out) if net.squash else grad
+        grads: list[torch.Tensor] = [torch.empty(0)] * len(params)
+        grad_x = None
+        for j in range(len(params) // 2 - 1, -1, -1):
+            weight, x = params[2 * j], saved[2 * j]
+            if need_flat:
+                if weight.shape[1] == 1:      # baddbmm(b, W, x^T)^T
+                    g_t = g.transpose(1, 2)
+                    grads[2 * j], grads[2 * j + 1] = torch.bmm(g_t, x), g_t.sum(2, keepdim=True)
+                else:                         # baddbmm(b, x, W^T)
+                    grads[2 * j] = torch.bmm(x.transpose(1, 2), g).transpose(1, 2)
+                    grads[2 * j + 1] = g.sum(1, keepdim=True)
+            if j == 0 and not need_x:
+                break
+            g_x = torch.bmm(g, weight)
+            if j == 0:
+                grad_x = g_x
+            else:
+                g = torch.ops.aten.leaky_relu_backward(g_x, saved[2 * j - 1], net.slope, False)
+        grad_flat = torch.cat([t.reshape(-1) for t in grads]) if need_flat else None
+        return grad_x, grad_flat, None
 
 
 class StackedMLP:
@@ -128,13 +171,7 @@ class StackedMLP:
 
     def __call__(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
         """x (K, B, in) -> (K, B, out); `detach`: no gradient to these parameters (only to x)."""
-        params = self.tensors(self.flat.detach() if detach else self.flat)
-        last = len(params) // 2 - 1
-        for j in range(last + 1):
-            x = stacked_linear(x, params[2 * j], params[2 * j + 1])
-            if j < last:
-                x = torch.nn.functional.leaky_relu(x, self.slope)
-        return torch.tanh(x) if self.squash else x
+        return _StackedMLPFunction.apply(x, self.flat.detach() if detach else self.flat, self)
 
     def state_dict(self, k: int) -> dict[str, torch.Tensor]:
         params = self.tensors(self.flat.detach())

@@ -145,7 +145,8 @@ def batch_models(spec: schema.RunSpec, seeds: list[int]):
     from hpo.training import TrainingDiverged, worker_device
 
     device = worker_device()
-    training, diverged = batched.train_dropping_diverged(lambda left: batched.fit_batched(spec, left, device), seeds)
+    training, diverged = batched.train_dropping_diverged(
+        lambda left: batched.fit_batched(spec, left, device=device), seeds)
 
     def model(seed: int):
         if seed in diverged:
