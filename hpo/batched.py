@@ -500,8 +500,10 @@ def train_batched(spec: schema.RunSpec, seeds: Sequence[int], out_root: str | Pa
 
 
 def train_batched_into(spec: schema.RunSpec, seeds: Sequence[int], run_dirs: Sequence[str | Path], *,
-                       device: str = "cpu", progress: bool = True, torch_threads: int = 1) -> list[Path]:
-    """train_batched with the run directory of each seed given (e.g. a sweep cell's; none: [])."""
+                       device: str = "cpu", progress: bool = True, torch_threads: int = 1,
+                       on_progress: Callable[[int], None] | None = None) -> list[Path]:
+    """train_batched with the run directory of each seed given (e.g. a sweep cell's; none: []);
+    `on_progress(steps)` as in fit_batched."""
     seeds = check_batch(spec, seeds)
     device = check_device(device)
     if torch_threads < 1:
@@ -525,7 +527,7 @@ def train_batched_into(spec: schema.RunSpec, seeds: Sequence[int], run_dirs: Seq
         refuse_existing()     # one started by another process since
         for run, seed in zip(runs, seeds):
             run.create(RunRecord.new(spec, seed=seed, torch_threads=torch_threads, device=device))
-        training = fit_batched(spec, seeds, device=device, progress=progress)
+        training = fit_batched(spec, seeds, device=device, progress=progress, on_progress=on_progress)
         for k, run in enumerate(runs):
             # RunRecord says what ran; how it was computed goes beside the progress
             status = {"steps_done": training.num_timesteps, "finished": True, "episodes": training.episodes,
@@ -537,8 +539,12 @@ def train_batched_into(spec: schema.RunSpec, seeds: Sequence[int], run_dirs: Seq
 
 
 def fit_batched(spec: schema.RunSpec, seeds: Sequence[int], device: str = "cpu",
-                progress: bool = False) -> BatchedTraining:
-    """The training loop (SB3's learn with train_freq (f, "step") and gradient_steps = -1)."""
+                progress: bool = False, on_progress: Callable[[int], None] | None = None) -> BatchedTraining:
+    """The training loop (SB3's learn with train_freq (f, "step") and gradient_steps = -1).
+
+    `on_progress(steps)`, if given, runs every twentieth of the steps (e.g. a sweep's
+    progress_steps for its running cells, as hpo.training.train's eval_callback does there).
+    """
     seeds = check_batch(spec, seeds)
     config, total = spec.config, spec.steps
     start_time = time.perf_counter()
@@ -576,6 +582,7 @@ def fit_batched(spec: schema.RunSpec, seeds: Sequence[int], device: str = "cpu",
                    unit="step", dynamic_ncols=True, file=sys.stderr, disable=None)
     obs, _ = venv.reset(seed=seeds)
     train_freq, learning_starts = config["train_freq"], config["learning_starts"]
+    report_every = max(1, total // 20)
     t = 0
     progress_remaining = 1.0
     while t < total:
@@ -605,6 +612,8 @@ def fit_batched(spec: schema.RunSpec, seeds: Sequence[int], device: str = "cpu",
             progress_remaining = 1.0 - float(t) / float(total)
             if bar is not None:
                 bar.update(1)
+            if on_progress is not None and t % report_every == 0:
+                on_progress(t)
         if t > learning_starts:
             learner.set_learning_rate(float(schedule(progress_remaining)))
             critic_losses, actor_losses = [], []

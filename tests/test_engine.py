@@ -71,6 +71,7 @@ def test_a_batched_sweep_equals_the_sb3_sweep(two_sweeps):
         assert [t.state for t in trials] == [TrialState.COMPLETE]
         trial = trials[0]
         assert len(trial.user_attrs["batch"]) == 3
+        assert trial.user_attrs["progress_steps"] == 300     # the batch reported its progress to the end
         run = RunDirectory(trial.user_attrs["run_dir"])
         assert run.status()["engine"] == "batched" and run.status()["batch_seeds"] == [0, 1, 2]
         assert {"cell.json", "COMPLETE", "model.zip"} <= {p.name for p in run.path.iterdir()}

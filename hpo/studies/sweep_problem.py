@@ -263,12 +263,15 @@ class BatchedCellObjective(CellObjective, BatchObjective):
                 outcomes.append(exc)
         todo = [i for i, outcome in enumerate(outcomes) if outcome is None]
         if todo:
-            for i, outcome in zip(todo, self._train_batch([cells[i] for i in todo], [finals[i] for i in todo])):
+            batch = self._train_batch([cells[i] for i in todo], [finals[i] for i in todo], [trials[i] for i in todo])
+            for i, outcome in zip(todo, batch):
                 outcomes[i] = outcome
         return [self._record(trial, outcome) for trial, outcome in zip(trials, outcomes)]
 
-    def _train_batch(self, cells: list[dict[str, Any]], finals: list[Path]) -> list[dict[str, Any] | Exception]:
-        """Train the cells' seeds as one batch and score each; per cell its result or its error."""
+    def _train_batch(self, cells: list[dict[str, Any]], finals: list[Path],
+                     trials: list[optuna.Trial]) -> list[dict[str, Any] | Exception]:
+        """Train the cells' seeds as one batch and score each; per cell its result or its error.
+        The batch's progress is each running cell's progress_steps (`sweep status`)."""
         from hpo import batched
         from hpo.evaluation import load_agent
         from hpo.runs import RunDirectory
@@ -283,8 +286,15 @@ class BatchedCellObjective(CellObjective, BatchObjective):
                 # what a killed batch or a diverged one left: the engine has no checkpoint to resume
                 shutil.rmtree(partials[seed], ignore_errors=True)
                 partials[seed].parent.mkdir(parents=True, exist_ok=True)
+            running = [trial for trial, cell in zip(trials, cells) if cell["seed"] in seeds]
+
+            def report(steps: int) -> None:
+                for trial in running:
+                    trial.set_user_attr("progress_steps", steps)
+
             start = time.perf_counter()
-            batched.train_batched_into(spec, seeds, [partials[seed] for seed in seeds], progress=False, device=device)
+            batched.train_batched_into(spec, seeds, [partials[seed] for seed in seeds], progress=False, device=device,
+                                       on_progress=report)
             return time.perf_counter() - start
 
         try:
