@@ -98,6 +98,44 @@ def test_vector_env_refuses_bad_actions_and_mixed_envs():
 
 # --- the engine against SB3 -------------------------------------------------------------------------
 
+@pytest.mark.parametrize("squash, out", [(False, 1), (True, 3)])   # a critic, an actor
+def test_stacked_network_gradients_equal_autograd_through_plain_ops(squash, out):
+    # the reference: autograd through each layer's baddbmm, leaky_relu and tanh (torch's own
+    # backward); the engine's one-node forward must give the same float32 numbers, bit for bit
+    k, batch, sizes, slope = 3, 17, (5, 8, 7, out), 0.3
+    g = torch.Generator().manual_seed(0)
+    weights = [torch.randn(k, b, a, generator=g) / a ** 0.5 for a, b in zip(sizes, sizes[1:])]
+    biases = [torch.randn(k, b, generator=g) * 0.1 for b in sizes[1:]]
+    net = batched.StackedMLP([f"l{j}" for j in range(3)], weights, biases, slope, squash)
+    x = torch.randn(k, batch, sizes[0], generator=g)
+    upstream = torch.randn(k, batch, out, generator=g)
+
+    def plain(x, params):
+        for j in range(3):
+            w, b = params[2 * j], params[2 * j + 1]
+            x = (torch.baddbmm(b[:, :, None], w, x.transpose(1, 2)).transpose(1, 2) if w.shape[1] == 1
+                 else torch.baddbmm(b[:, None, :], x, w.transpose(1, 2)))
+            if j < 2:
+                x = torch.nn.functional.leaky_relu(x, slope)
+        return torch.tanh(x) if squash else x
+
+    flat = net.flat.detach().clone().requires_grad_(True)
+    x_ref = x.clone().requires_grad_(True)
+    expected = plain(x_ref, net.tensors(flat))
+    (expected * upstream).sum().backward()
+    x_engine = x.clone().requires_grad_(True)
+    actual = net(x_engine)
+    (actual * upstream).sum().backward()
+    assert torch.equal(actual, expected)
+    assert torch.equal(net.flat.grad, flat.grad)
+    assert torch.equal(x_engine.grad, x_ref.grad)
+    # detach: the input's gradient only
+    net.flat.grad = None
+    x_detached = x.clone().requires_grad_(True)
+    (net(x_detached, detach=True) * upstream).sum().backward()
+    assert net.flat.grad is None and torch.equal(x_detached.grad, x_ref.grad)
+
+
 def test_engine_updates_match_sb3_ddpg():
     """K = 1, the same initial weights, replay contents and minibatch indices: 100 updates."""
     spec = tiny_spec(steps=10_000)
