@@ -220,6 +220,22 @@ def test_a_diverged_seed_ends_a_batched_trial_as_it_ends_an_sb3_trial(tmp_path, 
     assert trial.user_attrs["seeds"] == seeds and len(trial.user_attrs["seed_mean_reward"]) == 1
 
 
+@pytest.mark.dask
+def test_a_batched_study_on_dask_stores_what_the_local_executor_stores(tmp_path):
+    pytest.importorskip("distributed")
+    path = agent_study(tmp_path, "batched", search=["gamma", "tau"])   # the learning rate stays valid
+    trials = {}
+    for executor in ("local", "dask"):
+        assert main(["study", "launch", str(path), "--name", executor, "--executor", executor,
+                     "--storage", url_of(tmp_path)]) == 0
+        [trials[executor]] = storage.load_study(storage.open_storage(url_of(tmp_path)), executor).get_trials()
+    local, remote = trials["local"], trials["dask"]
+    assert local.state == remote.state == TrialState.COMPLETE and "dask_pid" in remote.user_attrs
+    assert remote.params == local.params and remote.user_attrs["seeds"] == local.user_attrs["seeds"]
+    for attr in ("seed_mean_reward", "seed_mean_reward_noise_free", "seed_rms_error"):
+        np.testing.assert_allclose(remote.user_attrs[attr], local.user_attrs[attr], err_msg=attr, **FLOAT32)
+
+
 # --- the workers' device -----------------------------------------------------------------------------
 
 @pytest.mark.parametrize("engine", ["sb3", "batched"])
