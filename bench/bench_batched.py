@@ -5,7 +5,8 @@ the paper's configuration (actor 2 x 25, batch 261, train_freq 2 with one gradie
 step), for the critic 2 x 64 and the paper's 4 x 295: SB3 (one agent) and the engine with K
 agents (K x its env steps). Each rate is the CPU time of `--steps` more steps after a warm-up
 past learning_starts (the difference of two runs for the engine), so model building and the
-random warm-up are left out; SB3 and the engine take turns for `--rounds` rounds and each rate
+random warm-up are left out (and a process's one-time start-up costs: one untimed run of each
+comes first); SB3 and the engine take turns for `--rounds` rounds and each rate
 is the median over them (a shared machine's slow spells then hit all alike). For 4 x 295 also the engine's FLOP/s in its gradient steps against
 the FLOP/s of a large matrix multiply on this core (the matmul peak it could reach).
 
@@ -101,6 +102,10 @@ def main(argv: list[str] | None = None) -> None:
     for name, critic in CRITICS.items():
         steps = args.steps if name == "2x64" else args.big_steps
         rates: dict[object, list[float]] = {"sb3": [], **{k: [] for k in args.ks}}
+        # a process's first training pays one-time costs (lazy imports and initialisation) that
+        # would inflate the subtracted warm-up run and so the rate: one untimed run of each first
+        sb3_rate(critic, 10)
+        engine_rate(critic, 1, 10)
         for _ in range(args.rounds):
             rates["sb3"].append(sb3_rate(critic, steps))
             for k in args.ks:
