@@ -64,6 +64,9 @@ def error(message: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if hasattr(args, "worker_device"):     # a command that starts workers (hpo.study_cmd.add_device_option)
+            from hpo.training import use_device
+            use_device(args.worker_device)
         with warnings.catch_warnings():
             warnings.showwarning = _one_line_warning
             return int(args.func(args) or 0)

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from hpo.schema import ENGINES
-from hpo.study_cmd import STORAGE_HELP
+from hpo.study_cmd import STORAGE_HELP, add_device_option
 
 BANDS = ("std", "sem", "bootstrap")  # reports.curves.BANDS, without importing matplotlib for --help
 SCALES = ("demo", "small", "paper")  # the files of studies/paper/ (hpo.paper checks them)
@@ -45,8 +45,7 @@ def register(subparsers) -> None:
                        "stored, a new sweep sb3")
     paper.add_argument("--batch-size", type=int, metavar="K", help="with --engine batched: seeds per batch at most "
                        "(default 8)")
-    paper.add_argument("--device", help="torch device the sweeps' workers train on: cpu, cuda or cuda:N (default: "
-                       "$SEC_HPO_DEVICE, else cpu)")
+    add_device_option(paper)
     paper.add_argument("--storage", metavar="URL", help="database URL (default: sqlite:///OUT/sec_hpo.db)")
     paper.add_argument("--no-progress", action="store_true", help="no progress bar")
     paper.set_defaults(func=run_paper)
@@ -64,9 +63,7 @@ def run_report(args: argparse.Namespace) -> int:
 def run_paper(args: argparse.Namespace) -> int:
     from hpo import paper
     from hpo.study_cmd import _log_setup
-    from hpo.training import use_device
 
-    use_device(args.device)
     _log_setup()
     benchmarks = ["grid", "drive"] if args.benchmark == "both" else [args.benchmark]
     reports = paper.reproduce(args.scale, benchmarks, Path(args.out), workers=args.workers,

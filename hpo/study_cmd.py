@@ -95,12 +95,16 @@ def register(subparsers) -> None:
         sub.add_argument("--storage", metavar="URL", help=STORAGE_HELP)
 
 
-DEVICE_HELP = ("torch device the workers train on: cpu, cuda or cuda:N (default: $SEC_HPO_DEVICE, else cpu); "
-               "each worker's own choice, not stored with the study")
+def add_device_option(parser) -> None:
+    """--device of the commands that start workers; hpo.cli.main applies it (hpo.training.use_device)
+    before the command runs."""
+    parser.add_argument("--device", dest="worker_device",
+                        help="torch device the workers train on: cpu, cuda or cuda:N (default: $SEC_HPO_DEVICE, "
+                             "else cpu); each worker's own choice, not stored with the study or sweep")
 
 
 def add_executor_options(parser) -> None:
-    parser.add_argument("--device", help=DEVICE_HELP)
+    add_device_option(parser)
     parser.add_argument("--executor", choices=("local", "dask"), default="local",
                         help="local: worker processes here; dask: objectives on dask.distributed workers, "
                              "storage and leases kept by this process")
@@ -109,7 +113,7 @@ def add_executor_options(parser) -> None:
 
 
 def add_worker_options(parser) -> None:
-    parser.add_argument("--device", help=DEVICE_HELP)
+    add_device_option(parser)
     parser.add_argument("--index", type=int, default=0, help="this worker's number in its trials' records "
                                                              "(e.g. $SLURM_ARRAY_TASK_ID)")
 
@@ -163,8 +167,6 @@ def run_launch(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from hpo import studies
-    from hpo.training import use_device
-    use_device(args.device)
     name = args.name if args.name is not None else Path(args.definition).stem
     return run_guarded(lambda: studies.launch(args.definition, name=name, storage_url=args.storage,
                                              trials=args.trials, workers=args.workers,
@@ -175,8 +177,6 @@ def run_launch(args: argparse.Namespace) -> int:
 
 def run_resume(args: argparse.Namespace) -> int:
     from hpo import studies
-    from hpo.training import use_device
-    use_device(args.device)
     return run_guarded(lambda: studies.resume(args.name, storage_url=args.storage, trials=args.trials,
                                              workers=args.workers, definition_path=args.definition,
                                              force=args.force, executor=args.executor, scheduler=args.scheduler),
@@ -185,8 +185,6 @@ def run_resume(args: argparse.Namespace) -> int:
 
 def run_worker(args: argparse.Namespace) -> int:
     from hpo import storage, studies
-    from hpo.training import use_device
-    use_device(args.device)
 
     def start():
         url = storage.resolve_url(args.storage)

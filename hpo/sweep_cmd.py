@@ -81,8 +81,6 @@ def register(subparsers) -> None:
 
 def run_run(args: argparse.Namespace) -> int:
     from hpo import sweeps
-    from hpo.training import use_device
-    use_device(args.device)
     from hpo.study_cmd import run_guarded
     return run_guarded(lambda: sweeps.run(config=args.config, benchmark=args.benchmark, methods=args.methods,
                                        seeds=args.seeds, steps=args.steps, workers=args.workers, name=args.name,
@@ -96,8 +94,6 @@ def run_run(args: argparse.Namespace) -> int:
 
 def run_resume(args: argparse.Namespace) -> int:
     from hpo import sweeps
-    from hpo.training import use_device
-    use_device(args.device)
     from hpo.study_cmd import run_guarded
     return run_guarded(lambda: sweeps.resume(args.name, storage_url=args.storage, workers=args.workers,
                                           executor=args.executor, scheduler=args.scheduler,
@@ -108,8 +104,6 @@ def run_resume(args: argparse.Namespace) -> int:
 
 def run_worker(args: argparse.Namespace) -> int:
     from hpo import sweeps
-    from hpo.training import use_device
-    use_device(args.device)
     return serve(lambda: sweeps.serve(args.name, storage_url=args.storage, index=args.index), "sweep", args.name)
 
 
