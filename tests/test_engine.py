@@ -9,7 +9,6 @@ last float32 bit). A metric is a smooth function of those parameters over a shor
 test case, so it inherits a difference of the same relative size; the same tolerance holds.
 """
 import os
-import signal
 import time
 from pathlib import Path
 
@@ -24,7 +23,7 @@ from hpo.cli import main
 from hpo.runs import RunDirectory, read_run_record
 from hpo.training import DEVICE_ENV, TrainingDiverged
 from test_batched import FLOAT32
-from test_sweeps import TINY, cli, run_file, trials_per_cell, url_of
+from test_sweeps import TINY, cli, kill_9_and_list_finished, run_file, trials_per_cell, url_of
 
 pytestmark = pytest.mark.slow
 METHODS = ["sec-ddpg", "ddpg"]
@@ -137,10 +136,7 @@ def test_kill_9_mid_batch_then_resume_completes_each_cell_once(two_sweeps, tmp_p
             latest = [trials[-1] for trials in trials_per_cell(tmp_path, "k").values()]
             done = sum(t.state == TrialState.COMPLETE for t in latest)
             running = sum(t.state == TrialState.RUNNING and "batch" in t.user_attrs for t in latest)
-    os.killpg(launcher.pid, signal.SIGKILL)
-    launcher.communicate(timeout=30)
-    before = {key: trials[-1].number for key, trials in trials_per_cell(tmp_path, "k").items()
-              if trials[-1].state == TrialState.COMPLETE}
+    before = kill_9_and_list_finished(launcher, tmp_path, "k")
     assert 2 <= len(before) < 6, "the kill came too late to test anything"
 
     sweeps.resume("k", storage_url=url_of(tmp_path), progress=False)

@@ -46,6 +46,15 @@ def cli(tmp_path: Path, *args: str) -> subprocess.Popen:
 
 
 
+def kill_9_and_list_finished(launcher: subprocess.Popen, tmp_path: Path, name: str) -> dict[str, int]:
+    """Kill the sweep command `launcher` (its whole session) with SIGKILL; then per finished cell
+    of sweep `name`, the number of its COMPLETE trial."""
+    os.killpg(launcher.pid, signal.SIGKILL)
+    launcher.communicate(timeout=30)
+    return {key: trials[-1].number for key, trials in trials_per_cell(tmp_path, name).items()
+            if trials[-1].state == TrialState.COMPLETE}
+
+
 def per_seed(tmp_path: Path, name: str) -> dict:
     cells = sweeps.results(name, storage_url=url_of(tmp_path)).cells
     assert (cells["state"] == "done").all(), cells[["method", "seed", "state", "error"]].to_string()
@@ -104,10 +113,7 @@ def test_kill_9_midway_then_resume_trains_only_the_missing_cells(reference, tmp_
         time.sleep(0.2)
         if (tmp_path / "sweeps.db").exists() and storage.study_exists(url_of(tmp_path), "k"):
             done = sum(t[-1].state == TrialState.COMPLETE for t in trials_per_cell(tmp_path, "k").values())
-    os.killpg(launcher.pid, signal.SIGKILL)
-    launcher.communicate(timeout=30)
-    before = {key: trials[-1].number for key, trials in trials_per_cell(tmp_path, "k").items()
-              if trials[-1].state == TrialState.COMPLETE}
+    before = kill_9_and_list_finished(launcher, tmp_path, "k")
     assert 2 <= len(before) < 8, "the kill came too late to test anything"
 
     sweeps.resume("k", storage_url=url_of(tmp_path), progress=False)
