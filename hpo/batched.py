@@ -21,10 +21,11 @@ seeds at once (issue 12). Seed k is the agent SB3 trains with seed k:
 
 Stacking: a layer is W (K, out, in) and b (K, out); products over the seed axis are batched
 matmuls (`stacked_linear`); a network's layers are views of one flat tensor, and its forward is
-one autograd node whose backward is autograd's op for op (`_StackedMLPFunction`). The optimisers are torch.optim's over the stacked tensors: Adam,
-RMSprop and SGD are elementwise with a step count common to all seeds (every seed updates at
-the same steps), so one optimiser over stacked tensors is K independent optimisers. Losses are
-summed over seeds; the gradient of the sum with respect to seed k's parameters is seed k's own.
+one autograd node whose backward is autograd's op for op (`_StackedMLPFunction`). The
+optimisers are torch.optim's over the stacked tensors: Adam, RMSprop and SGD are elementwise
+with a step count common to all seeds (every seed updates at the same steps), so one optimiser
+over stacked tensors is K independent optimisers. Losses are summed over seeds; the gradient of
+the sum with respect to seed k's parameters is seed k's own.
 
 Each seed ends as a normal run directory (hpo.runs.RunDirectory: config.json, curve.csv,
 model.zip, status.json with engine "batched" and the batch's seeds) holding a normal SB3 model,
@@ -82,7 +83,7 @@ class _StackedMLPFunction(torch.autograd.Function):
     the same kernels on the same operands in the same order (baddbmm's input and weight
     gradients as bmm products, the bias gradient as the sum over the batch, aten's
     leaky_relu_backward and tanh_backward), so the same float32 numbers, with a dozen graph nodes
-    fewer per call (~25 % of an update, 2 x 64 critic, K = 8). One exception, also exact: a
+    fewer per call. One exception, also exact: a
     one-output layer's input gradient is the outer product g W, whose every element is a single
     product, rather than (W^T g^T)^T, which would need a transposing copy.
     """
@@ -137,8 +138,8 @@ class StackedMLP:
     All parameters live in one flat tensor, `flat`: layer by layer, weight (K, out, in) then bias
     (K, out), each block contiguous; the layers are views of it (`tensors`). Its optimiser, its
     gradient reset and its Polyak update are then a few elementwise ops on one tensor rather than
-    a few per layer: the same numbers (every op is elementwise), ~1 ms less per update of a
-    2 x 64 critic at K = 8, a sixth of it.
+    a few per layer: the same numbers (every op is elementwise). With the one-node forward below,
+    +9.5 % env steps per CPU second at K = 8 (2 x 64 critic), measured side by side.
     `names` are the SB3 state-dict keys of the layers (e.g. "actor.mu.0"), so a seed's weights
     go back into its SB3 policy unchanged.
     """

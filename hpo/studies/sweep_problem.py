@@ -210,8 +210,8 @@ class CellObjective:
         every = max(1, spec.steps // 20)
         start = time.perf_counter()
         trained = train(spec, seed=cell["seed"], out_dir=partial, resume=True, progress=False,
-                        device=worker_device(), eval_callback=lambda model, step: trial.set_user_attr("progress_steps", step),
-                        eval_every=every)
+                        device=worker_device(), eval_every=every,
+                        eval_callback=lambda model, step: trial.set_user_attr("progress_steps", step))
         return self._score_and_store(trained.model, spec, cell, final, time.perf_counter() - start,
                                      trained.steps_per_s)
 
