@@ -93,7 +93,9 @@ def test_two_workers_share_one_sqlite_file(tmp_path, capfd):
     for fmt in ("csv", "parquet"):
         out = studies.export("pi", fmt=fmt, out=tmp_path / f"t.{fmt}", storage_url=url_of(tmp_path))
         frame = pd.read_csv(out) if fmt == "csv" else pd.read_parquet(out)
-        assert len(frame) == len(trials)
+        # one row per trial: a worker racing for the last slot may add a given-back FAIL trial
+        assert len(frame) == len(study.get_trials())
+        assert (frame["state"] == "COMPLETE").sum() == len(trials)
         assert {"state", "value", "duration_s", "attr_seed", "attr_worker", "attr_objective_s",
                 "params_voltage_ki"} <= set(frame.columns)
     best = yaml.safe_load(studies.best("pi", out=tmp_path / "best.yaml", storage_url=url_of(tmp_path)).read_text())
