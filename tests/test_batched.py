@@ -99,9 +99,10 @@ def test_vector_env_refuses_bad_actions_and_mixed_envs():
 # --- the engine against SB3 -------------------------------------------------------------------------
 
 @pytest.mark.parametrize("squash, out", [(False, 1), (True, 3)])   # a critic, an actor
-def test_stacked_network_gradients_equal_autograd_through_plain_ops(squash, out):
+def test_stacked_network_backward_equals_autograd_through_plain_ops(squash, out):
     # the reference: autograd through each layer's baddbmm, leaky_relu and tanh (torch's own
-    # backward); the engine's one-node forward must give the same float32 numbers, bit for bit
+    # backward); the engine's written-out forward and backward must give the same float32
+    # numbers, bit for bit
     k, batch, sizes, slope = 3, 17, (5, 8, 7, out), 0.3
     g = torch.Generator().manual_seed(0)
     weights = [torch.randn(k, b, a, generator=g) / a ** 0.5 for a, b in zip(sizes, sizes[1:])]
@@ -119,21 +120,62 @@ def test_stacked_network_gradients_equal_autograd_through_plain_ops(squash, out)
                 x = torch.nn.functional.leaky_relu(x, slope)
         return torch.tanh(x) if squash else x
 
-    flat = net.flat.detach().clone().requires_grad_(True)
+    flat = net.flat.clone().requires_grad_(True)
     x_ref = x.clone().requires_grad_(True)
     expected = plain(x_ref, net.tensors(flat))
     (expected * upstream).sum().backward()
-    x_engine = x.clone().requires_grad_(True)
-    actual = net(x_engine)
-    (actual * upstream).sum().backward()
-    assert torch.equal(actual, expected)
-    assert torch.equal(net.flat.grad, flat.grad)
-    assert torch.equal(x_engine.grad, x_ref.grad)
-    # detach: the input's gradient only
-    net.flat.grad = None
-    x_detached = x.clone().requires_grad_(True)
-    (net(x_detached, detach=True) * upstream).sum().backward()
-    assert net.flat.grad is None and torch.equal(x_detached.grad, x_ref.grad)
+    net.grad.fill_(np.nan)   # overwritten, not accumulated
+    actual, saved = net.forward(x, save=True)
+    grad_x = net.backward(upstream, saved, inputs=True)
+    assert torch.equal(actual, expected) and torch.equal(net(x), expected)
+    assert torch.equal(net.grad, flat.grad) and net.flat.grad is net.grad
+    assert torch.equal(grad_x, x_ref.grad)
+    # the input's gradient only: the parameters' are left alone
+    net.grad.fill_(np.nan)
+    assert torch.equal(net.backward(upstream, saved, params=False, inputs=True), x_ref.grad)
+    assert net.grad.isnan().all()
+    assert net.backward(upstream, saved) is None and torch.equal(net.grad, flat.grad)
+
+
+def test_engine_update_gradients_equal_autograd_of_the_losses():
+    # SB3's losses through autograd (the networks as plain ops of their stacked layers) against
+    # the engine's written-out gradients of one update, bit for bit, for the critic and the actor;
+    # a batch of 37 rows, so that 1 / N is not a power of two (it rounds)
+    spec = tiny_spec(steps=10_000, batch_size=37)
+    learner = batched.BatchedTD3([batched.build_sb3_model(spec, seed, "cpu") for seed in (0, 1)], spec.config)
+    g = torch.Generator().manual_seed(3)
+    k, batch = 2, spec.config["batch_size"]
+    obs_dim = learner.critics[0].shapes[0][2] - learner.actor.shapes[-1][1]
+    obs, next_obs = torch.randn(k, batch, obs_dim, generator=g), torch.randn(k, batch, obs_dim, generator=g)
+    actions = torch.rand(k, batch, learner.actor.shapes[-1][1], generator=g) * 2 - 1
+    dones = (torch.rand(k, batch, 1, generator=g) < 0.2).float()
+    rewards = torch.rand(k, batch, 1, generator=g) * -0.1
+
+    def plain(net, x, flat):
+        params = net.tensors(flat)
+        for j in range(len(params) // 2):
+            x = batched.stacked_linear(x, params[2 * j], params[2 * j + 1])
+            if j < len(params) // 2 - 1:
+                x = torch.nn.functional.leaky_relu(x, net.slope)
+        return torch.tanh(x) if net.squash else x
+
+    critic, actor = learner.critics[0], learner.actor
+    with torch.no_grad():
+        next_q = plain(learner.critic_targets[0], torch.cat([next_obs, plain(learner.actor_target, next_obs,
+                       learner.actor_target.flat).clamp(-1, 1)], -1), learner.critic_targets[0].flat)
+        target_q = rewards + (1 - dones) * learner.gamma * next_q
+    critic_flat = critic.flat.clone().requires_grad_(True)
+    critic_loss = ((plain(critic, torch.cat([obs, actions], -1), critic_flat) - target_q) ** 2).mean(dim=(1, 2))
+    critic_loss.sum().backward()
+    actor_flat = actor.flat.clone().requires_grad_(True)
+    # the actor's loss sees the critic after its step: taken from the engine below
+    learner.critic_optimizer.step = lambda: None   # keep the critic as it is, to compare at one point
+    learner.actor_optimizer.step = lambda: None
+    critic_losses, actor_losses = learner.update(obs, actions, next_obs, dones, rewards)
+    actor_loss = -plain(critic, torch.cat([obs, plain(actor, obs, actor_flat)], -1), critic.flat).mean(dim=(1, 2))
+    actor_loss.sum().backward()
+    assert torch.equal(critic_losses, critic_loss.detach()) and torch.equal(actor_losses, actor_loss.detach())
+    assert torch.equal(critic.grad, critic_flat.grad) and torch.equal(actor.grad, actor_flat.grad)
 
 
 def test_engine_updates_match_sb3_ddpg():
