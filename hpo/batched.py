@@ -88,10 +88,10 @@ class StackedMLP:
     its Polyak update are then a few elementwise ops on one tensor rather than a few per layer:
     the same numbers (every op is elementwise).
 
-    `backward` is what autograd runs through stacked_linear, leaky_relu and tanh, op for op: the
+    `backward` is what autograd runs through stacked_linear, leaky_relu_ and tanh, op for op: the
     same kernels on the same operands in the same order (baddbmm's input and weight gradients as
-    bmm products, the bias gradient as the sum over the batch, aten's leaky_relu_backward and
-    tanh_backward), so the same float32 numbers (test_batched checks it bit for bit), without
+    bmm products, the bias gradient as the sum over the batch, aten's leaky_relu_backward of the
+    in-place op and tanh_backward), so the same float32 numbers (test_batched checks it bit for bit), without
     building and walking a graph. One exception, also exact: a one-output layer's input
     gradient is the outer product g W, whose every element is a single product, rather than
     (W^T g^T)^T, which would need a transposing copy.
@@ -101,6 +101,8 @@ class StackedMLP:
 
     def __init__(self, names: list[str], weights: list[torch.Tensor], biases: list[torch.Tensor],
                  slope: float, squash: bool):
+        if slope <= 0:
+            raise ValueError(f"slope = {slope}: the in-place LeakyReLU needs a positive slope")
         self.names, self.slope, self.squash = names, slope, squash
         parts = [p for pair in zip(weights, biases) for p in pair]   # SB3's order: weight, bias per layer
         self.shapes = [p.shape for p in parts]
@@ -129,25 +131,25 @@ class StackedMLP:
         chunks = flat.split([shape.numel() for shape in self.shapes])
         return [chunk.view(shape) for chunk, shape in zip(chunks, self.shapes)]
 
-    @torch.no_grad()
     def forward(self, x: torch.Tensor, save: bool = False) -> tuple[torch.Tensor, list[torch.Tensor]]:
-        """x (K, B, in) -> (K, B, out), and (`save`) what `backward` needs: per layer its input,
-        then (hidden layers) its pre-activation; last the output."""
+        """x (K, B, in) -> (K, B, out), and (`save`) what `backward` needs: each layer's input,
+        then the output. (The parameters do not require gradients: nothing builds a graph.)"""
         last = len(self.params) // 2 - 1
         saved = [x]
         for j in range(last + 1):
             h = stacked_linear(x, self.params[2 * j], self.params[2 * j + 1])
             if j < last:
-                x = torch.nn.functional.leaky_relu(h, self.slope)
+                # in place: with a positive slope the output has the sign of the input, so the
+                # backward can read it (aten's self_is_result), as autograd does for leaky_relu_
+                x = torch.nn.functional.leaky_relu_(h, self.slope)
                 if save:
-                    saved += [h, x]
+                    saved.append(x)
         out = torch.tanh(h) if self.squash else h
         return out, saved + [out] if save else []
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         return self.forward(x)[0]
 
-    @torch.no_grad()
     def backward(self, grad: torch.Tensor, saved: list[torch.Tensor], params: bool = True,
                  inputs: bool = False) -> torch.Tensor | None:
         """From the gradient of the output (K, B, out): the parameters' gradients into `grad`
@@ -155,7 +157,7 @@ class StackedMLP:
         *saved, out = saved
         g = torch.ops.aten.tanh_backward(grad, out) if self.squash else grad
         for j in range(len(self.params) // 2 - 1, -1, -1):
-            weight, x = self.params[2 * j], saved[2 * j]
+            weight, x = self.params[2 * j], saved[j]
             if params:
                 grad_weight, grad_bias = self.grads[2 * j], self.grads[2 * j + 1]
                 if weight.shape[1] == 1:      # baddbmm(b, W, x^T)^T
@@ -170,7 +172,7 @@ class StackedMLP:
             g_x = torch.bmm(g, weight)
             if j == 0:
                 return g_x
-            g = torch.ops.aten.leaky_relu_backward(g_x, saved[2 * j - 1], self.slope, False)
+            g = torch.ops.aten.leaky_relu_backward(g_x, x, self.slope, True)
         return None
 
     def state_dict(self, k: int) -> dict[str, torch.Tensor]:
