@@ -172,7 +172,7 @@ class StackedMLP:
             g_x = torch.bmm(g, weight)
             if j == 0:
                 return g_x
-            g = torch.ops.aten.leaky_relu_backward(g_x, x, self.slope, True)
+            g = torch.ops.aten.leaky_relu_backward.grad_input(g_x, x, self.slope, True, grad_input=g_x)
         return None
 
     def state_dict(self, k: int) -> dict[str, torch.Tensor]:
