@@ -23,8 +23,9 @@ Stacking: a layer is W (K, out, in) and b (K, out); products over the seed axis 
 matmuls (`stacked_linear`); a network's layers are views of one flat tensor. The update's
 gradients are written out rather than taken by autograd (`StackedMLP.backward`,
 `BatchedTD3.update`): autograd's ops in autograd's order, so the same float32 numbers, without
-building a graph for every step (at K = 8 an update took 17 % less time). The
-optimisers are torch.optim's over the stacked tensors: Adam, RMSprop and SGD are elementwise
+building a graph for every step; with the hidden activations computed in place, an update at
+K = 8 takes 28 % less time than through autograd (3.59 vs 4.97 ms, medians of 5 runs side by
+side on the 2-core development machine). The optimisers are torch.optim's over the stacked tensors: Adam, RMSprop and SGD are elementwise
 with a step count common to all seeds (every seed updates at the same steps), so one optimiser
 over stacked tensors is K independent optimisers. Losses are summed over seeds; the gradient of
 the sum with respect to seed k's parameters is seed k's own.
@@ -88,13 +89,14 @@ class StackedMLP:
     its Polyak update are then a few elementwise ops on one tensor rather than a few per layer:
     the same numbers (every op is elementwise).
 
-    `backward` is what autograd runs through stacked_linear, leaky_relu_ and tanh, op for op: the
-    same kernels on the same operands in the same order (baddbmm's input and weight gradients as
-    bmm products, the bias gradient as the sum over the batch, aten's leaky_relu_backward of the
-    in-place op and tanh_backward), so the same float32 numbers (test_batched checks it bit for bit), without
-    building and walking a graph. One exception, also exact: a one-output layer's input
-    gradient is the outer product g W, whose every element is a single product, rather than
-    (W^T g^T)^T, which would need a transposing copy.
+    `backward` is what autograd runs through stacked_linear, leaky_relu_ and tanh, op for op:
+    the same kernels on the same operands in the same order (baddbmm's input and weight
+    gradients as bmm products, the bias gradient as the sum over the batch, aten's
+    leaky_relu_backward of the in-place op and tanh_backward), so the same float32 numbers
+    (test_batched checks them bit for bit), without building and walking a graph. One
+    exception, also exact: a one-output layer's input gradient is the outer product g W, whose
+    every element is a single product, rather than (W^T g^T)^T, which would need a transposing
+    copy. The hidden layers' activations are computed in place, which also saves time.
     `names` are the SB3 state-dict keys of the layers (e.g. "actor.mu.0"), so a seed's weights
     go back into its SB3 policy unchanged.
     """
