@@ -1,0 +1,152 @@
+"""The engine's networks: K copies of one SB3 MLP as stacked tensors, with the forward and the
+backward written out, and each seed's slice of an optimiser over them."""
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import torch
+from torch import nn
+
+
+def stacked_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """nn.Linear for each seed: x (K, B, in), weight (K, out, in), bias (K, out) -> (K, B, out).
+
+    A layer with one output is computed as W x^T: that is the product order torch's nn.Linear
+    takes for one output on the CPU, so seed k's numbers do not depend on K and equal SB3's
+    (measured bit for bit; the other order rounds differently).
+    """
+    if weight.shape[1] == 1:
+        return torch.baddbmm(bias[:, :, None], weight, x.transpose(1, 2)).transpose(1, 2)
+    return torch.baddbmm(bias[:, None, :], x, weight.transpose(1, 2))
+
+
+class StackedMLP:
+    """K copies of one SB3 MLP (Linear, LeakyReLU(slope), ..., Linear[, Tanh]) as stacked tensors,
+    with its forward and backward written out (no autograd graph).
+
+    All parameters live in one flat tensor, `flat`: layer by layer, weight (K, out, in) then bias
+    (K, out), each block contiguous; the layers are views of it (`params`), and its gradient
+    `grad` (also `flat.grad`, for the optimiser) is laid out alike (`grads`). Its optimiser and
+    its Polyak update are then a few elementwise ops on one tensor rather than a few per layer:
+    the same numbers (every op is elementwise).
+
+    `backward` is what autograd runs through stacked_linear, leaky_relu_ and tanh, op for op:
+    the same kernels on the same operands in the same order (baddbmm's input and weight
+    gradients as bmm products, the bias gradient as the sum over the batch, aten's
+    leaky_relu_backward of the in-place op and tanh_backward), so the same float32 numbers
+    (test_batched checks them bit for bit), without building and walking a graph. One
+    exception, also exact: a one-output layer's input gradient is the outer product g W, whose
+    every element is a single product, rather than (W^T g^T)^T, which would need a transposing
+    copy. The hidden layers' activations are computed in place, which also saves time.
+    `names` are the SB3 state-dict keys of the layers (e.g. "actor.mu.0"), so a seed's weights
+    go back into its SB3 policy unchanged.
+    """
+
+    def __init__(self, names: list[str], weights: list[torch.Tensor], biases: list[torch.Tensor],
+                 slope: float, squash: bool):
+        if slope <= 0:
+            raise ValueError(f"slope = {slope}: the in-place LeakyReLU needs a positive slope")
+        self.names, self.slope, self.squash = names, slope, squash
+        parts = [p for pair in zip(weights, biases) for p in pair]   # SB3's order: weight, bias per layer
+        self.shapes = [p.shape for p in parts]
+        self.flat = torch.cat([p.detach().reshape(-1) for p in parts])
+        self.grad = torch.zeros_like(self.flat)
+        self.flat.grad = self.grad
+        # views, valid for good: the optimiser and the Polyak update write `flat` in place
+        self.params, self.grads = self.tensors(self.flat), self.tensors(self.grad)
+
+    @classmethod
+    def from_policies(cls, policies: Sequence[nn.Module], prefix: str, slope: float, squash: bool,
+                      device: str) -> "StackedMLP":
+        module = policies[0].get_submodule(prefix)
+        names = [f"{prefix}.{name}" for name, layer in module.named_modules() if isinstance(layer, nn.Linear)]
+        states = [policy.state_dict() for policy in policies]
+
+        def stack(key: str) -> torch.Tensor:
+            return torch.stack([state[key] for state in states]).to(device)
+
+        return cls(names, [stack(f"{n}.weight") for n in names], [stack(f"{n}.bias") for n in names], slope, squash)
+
+    def tensors(self, flat: torch.Tensor | None = None) -> list[torch.Tensor]:
+        """`flat` (default: the parameters; or a tensor laid out like them, e.g. an optimiser's
+        moment) as the layers' tensors, in SB3's order (weight, bias per layer)."""
+        flat = self.flat if flat is None else flat
+        chunks = flat.split([shape.numel() for shape in self.shapes])
+        return [chunk.view(shape) for chunk, shape in zip(chunks, self.shapes)]
+
+    def forward(self, x: torch.Tensor, save: bool = False) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """x (K, B, in) -> (K, B, out), and (`save`) what `backward` needs: each layer's input,
+        then the output. (The parameters do not require gradients: nothing builds a graph.)"""
+        last = len(self.params) // 2 - 1
+        saved = [x]
+        for j in range(last + 1):
+            h = stacked_linear(x, self.params[2 * j], self.params[2 * j + 1])
+            if j < last:
+                # in place: with a positive slope the output has the sign of the input, so the
+                # backward can read it (aten's self_is_result), as autograd does for leaky_relu_
+                x = torch.nn.functional.leaky_relu_(h, self.slope)
+                if save:
+                    saved.append(x)
+        out = torch.tanh(h) if self.squash else h
+        return out, saved + [out] if save else []
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return self.forward(x)[0]
+
+    def backward(self, grad: torch.Tensor, saved: list[torch.Tensor], params: bool = True,
+                 inputs: bool = False) -> torch.Tensor | None:
+        """From the gradient of the output (K, B, out): the parameters' gradients into `grad`
+        (`params`; overwritten, not accumulated) and (`inputs`) the input's gradient, returned."""
+        *saved, out = saved
+        g = torch.ops.aten.tanh_backward(grad, out) if self.squash else grad
+        for j in range(len(self.params) // 2 - 1, -1, -1):
+            weight, x = self.params[2 * j], saved[j]
+            if params:
+                grad_weight, grad_bias = self.grads[2 * j], self.grads[2 * j + 1]
+                if weight.shape[1] == 1:      # baddbmm(b, W, x^T)^T
+                    g_t = g.transpose(1, 2)
+                    torch.bmm(g_t, x, out=grad_weight)
+                    torch.sum(g_t, 2, out=grad_bias)
+                else:                         # baddbmm(b, x, W^T)
+                    grad_weight.copy_(torch.bmm(x.transpose(1, 2), g).transpose(1, 2))
+                    torch.sum(g, 1, out=grad_bias)
+            if j == 0 and not inputs:
+                return None
+            g_x = torch.bmm(g, weight)
+            if j == 0:
+                return g_x
+            g = torch.ops.aten.leaky_relu_backward.grad_input(g_x, x, self.slope, True, grad_input=g_x)
+        return None
+
+    def state_dict(self, k: int) -> dict[str, torch.Tensor]:
+        out = {}
+        for j, name in enumerate(self.names):
+            out[f"{name}.weight"] = self.params[2 * j][k].cpu().clone()
+            out[f"{name}.bias"] = self.params[2 * j + 1][k].cpu().clone()
+        return out
+
+
+def optimizer_state(optimizer: torch.optim.Optimizer, nets: Sequence[StackedMLP], k: int,
+                    template: dict[str, Any]) -> dict[str, Any]:
+    """Seed k's slice of the optimizer over the nets' flat parameters, in the layout of `template`
+    (its SB3 optimizer's state_dict: one entry per layer tensor), so that a saved model resumes
+    with its own moments."""
+    def layer_values(net: StackedMLP, value: Any) -> list[Any]:
+        # a moment, laid out like the parameters, as seed k's layer tensors; the step count is shared
+        if not torch.is_tensor(value):
+            return [value] * len(net.shapes)
+        value = value.detach()
+        if not value.ndim:
+            return [value.cpu().clone() for _ in net.shapes]
+        return [layer[k].cpu().clone() for layer in net.tensors(value)]
+
+    state: dict[int, dict[str, Any]] = {}
+    index = 0   # SB3's parameter index: the nets' layer tensors one after the other
+    for net in nets:
+        values = {key: layer_values(net, value) for key, value in optimizer.state.get(net.flat, {}).items()}
+        for j in range(len(net.shapes)):
+            if values:
+                state[index] = {key: layers[j] for key, layers in values.items()}
+            index += 1
+    groups = [{**group, "lr": optimizer.param_groups[0]["lr"]} for group in template["param_groups"]]
+    return {"state": state, "param_groups": groups}
