@@ -98,6 +98,18 @@ def test_vector_env_refuses_bad_actions_and_mixed_envs():
 
 # --- the engine against SB3 -------------------------------------------------------------------------
 
+def plain_forward(net, x, flat):
+    """The network's forward as plain torch ops on the layers of `flat` (autograd's reference)."""
+    params = net.tensors(flat)
+    for j in range(len(params) // 2):
+        w, b = params[2 * j], params[2 * j + 1]
+        x = (torch.baddbmm(b[:, :, None], w, x.transpose(1, 2)).transpose(1, 2) if w.shape[1] == 1
+             else torch.baddbmm(b[:, None, :], x, w.transpose(1, 2)))
+        if j < len(params) // 2 - 1:
+            x = torch.nn.functional.leaky_relu(x, net.slope)
+    return torch.tanh(x) if net.squash else x
+
+
 @pytest.mark.parametrize("squash, out", [(False, 1), (True, 3)])   # a critic, an actor
 def test_stacked_network_backward_equals_autograd_through_plain_ops(squash, out):
     # the reference: autograd through each layer's baddbmm, leaky_relu and tanh (torch's own
@@ -111,18 +123,9 @@ def test_stacked_network_backward_equals_autograd_through_plain_ops(squash, out)
     x = torch.randn(k, batch, sizes[0], generator=g)
     upstream = torch.randn(k, batch, out, generator=g)
 
-    def plain(x, params):
-        for j in range(3):
-            w, b = params[2 * j], params[2 * j + 1]
-            x = (torch.baddbmm(b[:, :, None], w, x.transpose(1, 2)).transpose(1, 2) if w.shape[1] == 1
-                 else torch.baddbmm(b[:, None, :], x, w.transpose(1, 2)))
-            if j < 2:
-                x = torch.nn.functional.leaky_relu(x, slope)
-        return torch.tanh(x) if squash else x
-
     flat = net.flat.clone().requires_grad_(True)
     x_ref = x.clone().requires_grad_(True)
-    expected = plain(x_ref, net.tensors(flat))
+    expected = plain_forward(net, x_ref, flat)
     (expected * upstream).sum().backward()
     net.grad.fill_(np.nan)   # overwritten, not accumulated
     actual, saved = net.forward(x, save=True)
@@ -151,29 +154,22 @@ def test_engine_update_gradients_equal_autograd_of_the_losses():
     dones = (torch.rand(k, batch, 1, generator=g) < 0.2).float()
     rewards = torch.rand(k, batch, 1, generator=g) * -0.1
 
-    def plain(net, x, flat):
-        params = net.tensors(flat)
-        for j in range(len(params) // 2):
-            x = batched.stacked_linear(x, params[2 * j], params[2 * j + 1])
-            if j < len(params) // 2 - 1:
-                x = torch.nn.functional.leaky_relu(x, net.slope)
-        return torch.tanh(x) if net.squash else x
-
-    critic, actor = learner.critics[0], learner.actor
+    critic, actor, critic_target = learner.critics[0], learner.actor, learner.critic_targets[0]
     with torch.no_grad():
-        next_q = plain(learner.critic_targets[0], torch.cat([next_obs, plain(learner.actor_target, next_obs,
-                       learner.actor_target.flat).clamp(-1, 1)], -1), learner.critic_targets[0].flat)
+        next_actions = plain_forward(learner.actor_target, next_obs, learner.actor_target.flat).clamp(-1, 1)
+        next_q = plain_forward(critic_target, torch.cat([next_obs, next_actions], -1), critic_target.flat)
         target_q = rewards + (1 - dones) * learner.gamma * next_q
     critic_flat = critic.flat.clone().requires_grad_(True)
-    critic_loss = ((plain(critic, torch.cat([obs, actions], -1), critic_flat) - target_q) ** 2).mean(dim=(1, 2))
+    q = plain_forward(critic, torch.cat([obs, actions], -1), critic_flat)
+    critic_loss = ((q - target_q) ** 2).mean(dim=(1, 2))
     critic_loss.sum().backward()
+    # the actor's loss is taken at the same critic: the engine's optimiser steps are left out
     actor_flat = actor.flat.clone().requires_grad_(True)
-    # the actor's loss sees the critic after its step: taken from the engine below
-    learner.critic_optimizer.step = lambda: None   # keep the critic as it is, to compare at one point
-    learner.actor_optimizer.step = lambda: None
-    critic_losses, actor_losses = learner.update(obs, actions, next_obs, dones, rewards)
-    actor_loss = -plain(critic, torch.cat([obs, plain(actor, obs, actor_flat)], -1), critic.flat).mean(dim=(1, 2))
+    actor_loss = -plain_forward(critic, torch.cat([obs, plain_forward(actor, obs, actor_flat)], -1),
+                                critic.flat).mean(dim=(1, 2))
     actor_loss.sum().backward()
+    learner.critic_optimizer.step = learner.actor_optimizer.step = lambda: None
+    critic_losses, actor_losses = learner.update(obs, actions, next_obs, dones, rewards)
     assert torch.equal(critic_losses, critic_loss.detach()) and torch.equal(actor_losses, actor_loss.detach())
     assert torch.equal(critic.grad, critic_flat.grad) and torch.equal(actor.grad, actor_flat.grad)
 
