@@ -259,10 +259,10 @@ class BatchObjective:
         raise NotImplementedError
 
 
-def claim_batch(study: optuna.Study, objective: BatchObjective) -> list[optuna.Trial]:
+def claim_batch(study: optuna.Study, objective: BatchObjective, holder: lease.Holder) -> list[optuna.Trial]:
     """Up to `batch_size` queued trials of one group: the group of the oldest queued trial, oldest
-    first. Each is claimed as Study.ask claims a queued trial, so no other process gets it; []
-    where other processes took them all first."""
+    first. Each is claimed as Study.ask claims a queued trial, so no other process gets it, and
+    records `holder` at once (record_holder); [] where other processes took them all first."""
     waiting = study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
     if not waiting:
         return []
@@ -274,8 +274,17 @@ def claim_batch(study: optuna.Study, objective: BatchObjective) -> list[optuna.T
         if objective.group(frozen) == group:
             trial = storage.claim_waiting_trial(study, frozen)
             if trial is not None:
+                record_holder(trial, holder)
                 claimed.append(trial)
     return claimed
+
+
+def record_holder(trial: optuna.Trial, holder: lease.Holder) -> None:
+    """Record who runs `trial`, first thing after taking it: until then a dead worker's trial
+    looks like one still being taken, stale only after lease.grace_s (hpo.lease), so `resume`
+    right after a kill would leave it RUNNING."""
+    for key, value in holder.attrs().items():
+        trial.set_user_attr(key, value)
 
 
 def run_trials(worker: Worker, study: optuna.Study, objective: Callable[[optuna.Trial], float] | BatchObjective,
@@ -299,7 +308,7 @@ def run_trials(worker: Worker, study: optuna.Study, objective: Callable[[optuna.
         if study.user_attrs.get(HALTED_ATTR) or not wants_work(study, budget, queued_only=queued_only or batched):
             return
         if batched:
-            trials, run = claim_batch(study, objective), objective
+            trials, run = claim_batch(study, objective, holder), objective
             if not trials:
                 continue
         else:
@@ -307,13 +316,14 @@ def run_trials(worker: Worker, study: optuna.Study, objective: Callable[[optuna.
                 # optuna's note that its heartbeat expects Study.optimize: hpo.lease beats here instead
                 warnings.simplefilter("ignore", UserWarning)
                 trial = study.ask()
+            record_holder(trial, holder)
             # a new trial where the queue emptied meanwhile (queued_only) or beyond the budget is not run
             if not lease.was_queued(study, trial) and (queued_only or over_budget(study, trial, budget)):
                 lease.give_back(study, trial)
                 continue
             trials, run = [trial], functools.partial(_one, objective)
         try:
-            run_batch(study, trials, run, holder=holder, signals=signals, trial_seed=trial_seed, policy=policy)
+            run_batch(study, trials, run, signals=signals, trial_seed=trial_seed, policy=policy)
         except optuna.exceptions.UpdateFinishedTrialError:
             # another process failed the trial as stale while it ran (its holder looked dead, e.g.
             # a remote worker paused past the grace period) and re-queued it: the retry owns it now
@@ -326,7 +336,7 @@ def _one(objective: Callable[[optuna.Trial], float], trials: list[optuna.Trial])
 
 
 def run_batch(study: optuna.Study, trials: list[optuna.Trial],
-              objective: Callable[[list[optuna.Trial]], list[float]], *, holder: lease.Holder,
+              objective: Callable[[list[optuna.Trial]], list[float]], *,
               signals: StopSignals, trial_seed: Callable[[int], int], policy: lease.LeasePolicy) -> None:
     """Run `objective(trials)` under a heartbeat per trial and tell each trial its outcome:
     COMPLETE with its value (FAIL for a NaN value); for what the objective raises, every trial
@@ -334,8 +344,6 @@ def run_batch(study: optuna.Study, trials: list[optuna.Trial],
     are re-queued and the exception re-raised; a code error also halts the study. The trials of
     a batch of several record each other's numbers (`batch`) and the batch's seconds."""
     for trial in trials:
-        for key, value in holder.attrs().items():
-            trial.set_user_attr(key, value)
         if "seed" not in trial.user_attrs:
             trial.set_user_attr("seed", trial_seed(trial.number))
         if len(trials) > 1:

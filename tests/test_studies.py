@@ -160,6 +160,11 @@ def test_resume_keeps_the_budget_and_workers_given_at_launch(tmp_path, capsys):
     launcher.communicate(timeout=30)
     assert main(["study", "status", "pi", "--storage", url_of(tmp_path)]) == 0
     assert "/6 finished" in capsys.readouterr().out
+    # a worker killed between taking a trial and recording itself (hpo.workers.record_holder, a
+    # few writes) leaves a trial that is stale only after lease.grace_s (5 s here, hpo.lease):
+    # wait that out, as a user resuming it would have to, rather than race it
+    if any(lease.Holder.from_attrs(t.user_attrs) is None for t in running_trials(tmp_path, "pi")):
+        time.sleep(6)
     result = studies.resume("pi", storage_url=url_of(tmp_path))
     assert result.budget == 6 and result.finished == 6
     assert studies.open_study(url_of(tmp_path), "pi")[1].workers == 2
