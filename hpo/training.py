@@ -249,12 +249,12 @@ def worker_device() -> str:
     return check_device(os.environ.get(DEVICE_ENV) or "cpu")
 
 
-def use_device(device: str | None) -> str:
-    """`device` (checked) for the workers this process starts; None: $SEC_HPO_DEVICE or cpu.
-    A bad device fails here, once, rather than in every trial."""
+def use_device(device: str | None) -> None:
+    """`device` (checked) for the workers this process starts; None: $SEC_HPO_DEVICE or cpu,
+    checked too. A bad device fails here, once, rather than in every trial."""
     if device is not None:
         os.environ[DEVICE_ENV] = check_device(device)
-    return worker_device()
+    worker_device()
 
 
 def check_device(device: str) -> str:

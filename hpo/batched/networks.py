@@ -67,10 +67,9 @@ class StackedMLP:
 
         return cls(names, [stack(f"{n}.weight") for n in names], [stack(f"{n}.bias") for n in names], slope, squash)
 
-    def tensors(self, flat: torch.Tensor | None = None) -> list[torch.Tensor]:
-        """`flat` (default: the parameters; or a tensor laid out like them, e.g. an optimiser's
-        moment) as the layers' tensors, in SB3's order (weight, bias per layer)."""
-        flat = self.flat if flat is None else flat
+    def tensors(self, flat: torch.Tensor) -> list[torch.Tensor]:
+        """`flat` (the parameters, their gradient, or a tensor laid out like them, e.g. an
+        optimiser's moment) as the layers' tensors, in SB3's order (weight, bias per layer)."""
         chunks = flat.split([shape.numel() for shape in self.shapes])
         return [chunk.view(shape) for chunk, shape in zip(chunks, self.shapes)]
 
@@ -99,24 +98,25 @@ class StackedMLP:
         (`params`; overwritten, not accumulated) and (`inputs`) the input's gradient, returned."""
         *saved, out = saved
         g = torch.ops.aten.tanh_backward(grad, out) if self.squash else grad
-        for j in range(len(self.params) // 2 - 1, -1, -1):
-            weight, x = self.params[2 * j], saved[j]
+        for j in range(len(self.params) // 2 - 1, 0, -1):
             if params:
-                grad_weight, grad_bias = self.grads[2 * j], self.grads[2 * j + 1]
-                if weight.shape[1] == 1:      # baddbmm(b, W, x^T)^T
-                    g_t = g.transpose(1, 2)
-                    torch.bmm(g_t, x, out=grad_weight)
-                    torch.sum(g_t, 2, out=grad_bias)
-                else:                         # baddbmm(b, x, W^T)
-                    grad_weight.copy_(torch.bmm(x.transpose(1, 2), g).transpose(1, 2))
-                    torch.sum(g, 1, out=grad_bias)
-            if j == 0 and not inputs:
-                return None
-            g_x = torch.bmm(g, weight)
-            if j == 0:
-                return g_x
-            g = torch.ops.aten.leaky_relu_backward.grad_input(g_x, x, self.slope, True, grad_input=g_x)
-        return None
+                self._layer_gradients(j, g, saved[j])
+            g_x = torch.bmm(g, self.params[2 * j])
+            g = torch.ops.aten.leaky_relu_backward.grad_input(g_x, saved[j], self.slope, True, grad_input=g_x)
+        if params:
+            self._layer_gradients(0, g, saved[0])
+        return torch.bmm(g, self.params[0]) if inputs else None
+
+    def _layer_gradients(self, j: int, g: torch.Tensor, x: torch.Tensor) -> None:
+        """Layer j's weight and bias gradients from its output's gradient g and its input x."""
+        grad_weight, grad_bias = self.grads[2 * j], self.grads[2 * j + 1]
+        if grad_weight.shape[1] == 1:      # baddbmm(b, W, x^T)^T
+            g_t = g.transpose(1, 2)
+            torch.bmm(g_t, x, out=grad_weight)
+            torch.sum(g_t, 2, out=grad_bias)
+        else:                              # baddbmm(b, x, W^T)
+            grad_weight.copy_(torch.bmm(x.transpose(1, 2), g).transpose(1, 2))
+            torch.sum(g, 1, out=grad_bias)
 
     def state_dict(self, k: int) -> dict[str, torch.Tensor]:
         out = {}
