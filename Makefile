@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo test bench clean
+.PHONY: install demo test test-fast lint bench clean
 
 install: $(STAMP)
 
@@ -19,8 +19,16 @@ $(STAMP): pyproject.toml
 demo: install
 	$(VENV)/bin/sec-hpo demo
 
-test: install
+# lint first: it takes seconds, the suite about 10 minutes on 2 cores
+test: install lint
 	$(PY) -m pytest -q
+
+# the unit tests: no training runs, worker pools, servers or browsers (about a minute on 2 cores)
+test-fast: install lint
+	$(PY) -m pytest -q -m "not slow and not postgres and not dask"
+
+lint: install
+	$(VENV)/bin/ruff check .
 
 bench: install
 	$(PY) -m bench

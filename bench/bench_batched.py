@@ -1,4 +1,4 @@
-"""Training speed of the batched multi-seed engine (hpo.batched) against stable-baselines3.
+"""Training speed of the batched multi-seed engine (hpo.agents.batched) against stable-baselines3.
 
 Env steps per CPU second (one torch thread, one process, so per core) of SEC-DDPG training with
 the paper's configuration (actor 2 x 25, batch 261, train_freq 2 with one gradient step per env
@@ -7,7 +7,8 @@ agents (K x its env steps). Each rate is the CPU time of `--steps` more steps af
 past learning_starts (the difference of two runs for the engine), so model building and the
 random warm-up are left out (and a process's one-time start-up costs: one untimed run of each
 comes first); SB3 and the engine take turns for `--rounds` rounds and each rate
-is the median over them (a shared machine's slow spells then hit all alike). For 4 x 295 also the engine's FLOP/s in its gradient steps against
+is the median over them (a shared machine's slow spells then hit all alike). For 4 x 295 also the engine's FLOP/s
+in its gradient steps against
 the FLOP/s of a large matrix multiply on this core (the matmul peak it could reach).
 
     python -m bench.bench_batched [--ks 1 8 32] [--steps 400] [--big-steps 60] [--rounds 2]
@@ -22,8 +23,10 @@ import time
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from hpo import agents, batched, schema
-from hpo.training import DivergenceGuard, SecSchedule, find_sec_wrapper
+from hpo.agents import build, schema
+from hpo.agents.batched import learner as batched_learner
+from hpo.agents.batched import training as batched_training
+from hpo.agents.callbacks import DivergenceGuard, SecSchedule, find_sec_wrapper
 
 WARMUP = 150   # env steps: past learning_starts (100), so updates run in every timed step
 CRITICS = {"2x64": (2, 64), "4x295": (4, 295)}
@@ -36,8 +39,8 @@ def run_spec(critic: tuple[int, int], steps: int) -> schema.RunSpec:
 
 def sb3_rate(critic: tuple[int, int], steps: int) -> float:
     spec = run_spec(critic, WARMUP + steps)
-    env = DivergenceGuard(agents.make_training_env("grid", spec.config, spec.method, spec.steps))
-    model = agents.build_model(spec.config, env, algo="ddpg", seed=0, total_steps=spec.steps)
+    env = DivergenceGuard(build.make_training_env("grid", spec.config, spec.method, spec.steps))
+    model = build.build_model(spec.config, env, algo="ddpg", seed=0, total_steps=spec.steps)
     schedule = SecSchedule(find_sec_wrapper(env))
     model.learn(WARMUP, callback=schedule)
     start = time.process_time()
@@ -49,7 +52,7 @@ def engine_rate(critic: tuple[int, int], k: int, steps: int) -> float:
     seconds = []
     for total in (WARMUP, WARMUP + steps):
         start = time.process_time()
-        batched.fit_batched(run_spec(critic, total), list(range(k)))
+        batched_training.fit_batched(run_spec(critic, total), list(range(k)))
         seconds.append(time.process_time() - start)
     return k * steps / (seconds[1] - seconds[0])
 
@@ -57,7 +60,8 @@ def engine_rate(critic: tuple[int, int], k: int, steps: int) -> float:
 def matmul_share(k: int, reps: int = 5) -> tuple[float, float]:
     """(GFLOP/s of the engine's gradient step with the paper's networks, GFLOP/s of a 1024^3 sgemm)."""
     spec = run_spec(CRITICS["4x295"], 10_000)
-    learner = batched.BatchedTD3([batched.build_sb3_model(spec, s, "cpu") for s in range(k)], spec.config)
+    learner = batched_learner.BatchedTD3([batched_training.build_sb3_model(spec, s, "cpu") for s in range(k)],
+                                         spec.config)
     batch = spec.config["batch_size"]
     obs, next_obs = torch.randn(k, batch, 33), torch.randn(k, batch, 33)
     actions = torch.rand(k, batch, 6) * 2 - 1

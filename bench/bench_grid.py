@@ -6,12 +6,11 @@ import time
 
 import numpy as np
 
+from bench._timing import env_steps_per_s
 from envs.agent_env import make_agent_env
 from envs.grid.plant import GridPlant
-from hpo.agents import sec_config
-from hpo.schema import paper_config
-
-from bench._timing import env_steps_per_s
+from hpo.agents.build import sec_config
+from hpo.agents.schema import paper_config
 
 
 def wrapped_env_steps_per_s(steps: int) -> float:

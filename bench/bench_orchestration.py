@@ -24,10 +24,12 @@ import optuna
 import pandas as pd
 import yaml
 
-from hpo import studies
+from hpo.studies import engine as study_engine
+from hpo.studies import results as study_results
 
 SEARCH = {"voltage_kp": {"low": 0.0, "high": 0.5}, "voltage_ki": {"low": 1.0, "high": 2000.0, "log": True},
-          "current_kp": {"low": 1e-3, "high": 0.3, "log": True}, "current_ki": {"low": 0.1, "high": 1000.0, "log": True}}
+          "current_kp": {"low": 1e-3, "high": 0.3, "log": True}, "current_ki": {"low": 0.1, "high": 1000.0,
+                                                                                "log": True}}
 CASES = {"near-empty objective (1 x 10 steps)": {"episodes": 1, "episode_steps": 10},
          "HPO objective, 10 episodes x 1000 steps": {"episodes": 10, "episode_steps": 1000}}
 
@@ -47,7 +49,8 @@ def _quiet():
             os.close(saved)
 
 
-def measure(options: dict[str, int], trials: int, workers: int, folder: Path, url: str | None = None) -> dict[str, float]:
+def measure(options: dict[str, int], trials: int, workers: int, folder: Path,
+            url: str | None = None) -> dict[str, float]:
     """Per-trial times (module docstring) of the PI study on storage `url` (default: SQLite in `folder`)."""
     definition = {"benchmark": "grid", "method": "pi", "trials": trials, "workers": workers, "search": SEARCH,
                   "objective": {"options": options}}
@@ -56,9 +59,9 @@ def measure(options: dict[str, int], trials: int, workers: int, folder: Path, ur
     url = url or f"sqlite:///{folder / 'bench.db'}"
     start = pd.Timestamp.now()
     with _quiet():
-        studies.launch(path, storage_url=url)
+        study_engine.launch(path, storage_url=url)
     end = pd.Timestamp.now()
-    frame = studies.trials_frame(path.stem, storage_url=url)
+    frame = study_results.trials_frame(path.stem, storage_url=url)
     frame = frame[frame["state"] == "COMPLETE"].sort_values("datetime_start")
     objective = frame["attr_objective_s"]
     in_trial = frame["duration_s"] - objective

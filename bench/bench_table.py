@@ -1,5 +1,6 @@
 """One Markdown table of the project's speeds, every row measured in this run on this machine:
-env steps/s (grid plant bare, SEC-wrapped and batched; drive SEC-wrapped), training env steps/s
+env steps/s (grid plant bare, SEC-wrapped and batched; drive SEC-wrapped on both plants and
+batched), training env steps/s
 (SEC-DDPG and DDPG, the paper's networks and a small one), a gradient step's FLOP/s against the
 same matmuls, sweep cells per hour (1 and 2 workers, local and dask executors, a fixed tiny
 budget) and the study engine's overhead per trial on SQLite and PostgreSQL (a throwaway server,
@@ -44,7 +45,7 @@ def training_rate(steps: int, chunk: int, nets: dict) -> dict[str, float]:
 
 def sweep_cells_per_hour(seeds: int, steps: int, workers: int, executor: str, folder: Path) -> float:
     """Cells per hour of a sweep of 2 methods x `seeds` tiny cells (wall time of `sweep run`)."""
-    from hpo import sweeps
+    from hpo.sweeps.engine import engine as sweep_engine
 
     folder.mkdir(parents=True, exist_ok=True)
     run_file = folder / "tiny.yaml"
@@ -53,7 +54,7 @@ def sweep_cells_per_hour(seeds: int, steps: int, workers: int, executor: str, fo
     name = f"{executor}{workers}"
     start = time.perf_counter()
     with bench_orchestration._quiet():
-        sweeps.run(config=str(run_file), methods=["sec-ddpg", "ddpg"], seeds=f"0-{seeds - 1}", workers=workers,
+        sweep_engine.run(source=str(run_file), methods=["sec-ddpg", "ddpg"], seeds=f"0-{seeds - 1}", workers=workers,
                    name=name, test_cases=["steady-state"], storage_url=f"sqlite:///{folder / 'sweeps.db'}",
                    root=folder / name, progress=False, executor=executor)
     return 2 * seeds / (time.perf_counter() - start) * 3600
@@ -103,8 +104,11 @@ def main(argv: list[str] | None = None) -> None:
     row("grid env, SEC-wrapped (1 env)", bench_grid.wrapped_env_steps_per_s(n["env_steps"]), "env steps/s")
     row("grid plant, batched over 64 envs", bench_grid.batched_plant_env_steps_per_s(n["env_steps"] // 5, 64),
         "env steps/s")
-    row("drive env, SEC-wrapped (1 env)", bench_drive.wrapped_env_steps_per_s(n["env_steps"] // 5,
-                                                                            bench_drive.SOLVERS[0]), "env steps/s")
+    for plant in ("gem", "vector"):
+        row(f"drive env, SEC-wrapped (1 env, {plant} plant)",
+            bench_drive.wrapped_env_steps_per_s(n["env_steps"] // (50 if plant == "gem" else 5), plant), "env steps/s")
+    row("drive env (vector plant), batched over 64 envs", bench_drive.batched_env_steps_per_s(n["env_steps"] // 50, 64),
+        "env steps/s")
     for label, nets, steps in (("paper's networks (actor 2x25, critic 4x295)", {}, n["paper_train_steps"]),
                                ("small networks (critic 2x64)", bench_training.SMALL_NETS, n["train_steps"])):
         for method, rate in training_rate(steps, n["chunk"], nets).items():

@@ -24,8 +24,8 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
-from hpo import agents, schema
-from hpo.training import DivergenceGuard, LossGuard, SecSchedule, find_sec_wrapper
+from hpo.agents import build, schema
+from hpo.agents.callbacks import DivergenceGuard, LossGuard, SecSchedule, find_sec_wrapper
 
 SMALL_NETS = {"critic_layers": 2, "critic_neurons": 64}   # studies/runs/small_grid_*.yaml
 ATEN = torch.ops.aten
@@ -42,8 +42,8 @@ def paired_training_chunks(steps: int, chunk: int, nets: dict | None = None) -> 
     models, callbacks = {}, {}
     for method in ("sec-ddpg", "ddpg"):
         config = schema.validate(SMALL_NETS if nets is None else nets, method)
-        env = DivergenceGuard(agents.make_training_env("grid", config, method, total_steps=steps))
-        models[method] = agents.build_model(config, env, algo="ddpg", seed=0, total_steps=steps)
+        env = DivergenceGuard(build.make_training_env("grid", config, method, total_steps=steps))
+        models[method] = build.build_model(config, env, algo="ddpg", seed=0, total_steps=steps)
         sec = find_sec_wrapper(env)
         callbacks[method] = [LossGuard()] + ([SecSchedule(sec)] if sec is not None else [])
     seconds: dict[str, list[float]] = {m: [] for m in models}
@@ -57,7 +57,7 @@ def paired_training_chunks(steps: int, chunk: int, nets: dict | None = None) -> 
 
 def env_steps_per_s(method: str, steps: int) -> float:
     config = schema.validate({}, method)
-    env = agents.make_training_env("grid", config, method, total_steps=steps)
+    env = build.make_training_env("grid", config, method, total_steps=steps)
     env.reset(seed=0)
     actions = np.random.default_rng(0).uniform(-0.3, 0.3, size=(steps,) + env.action_space.shape)
     start = time.perf_counter()
@@ -85,8 +85,8 @@ class MatmulShapes(TorchDispatchMode):
 def paper_model_with_data(seed: int = 0):
     """DDPG with the paper's networks on the SEC grid env, its replay buffer holding 2000 steps."""
     config = schema.validate({"learning_starts": 2000}, "sec-ddpg")
-    env = agents.make_training_env("grid", config, "sec-ddpg", total_steps=100_000)
-    model = agents.build_model(config, env, algo="ddpg", seed=seed, total_steps=100_000)
+    env = build.make_training_env("grid", config, "sec-ddpg", total_steps=100_000)
+    model = build.build_model(config, env, algo="ddpg", seed=seed, total_steps=100_000)
     model.learn(2000)   # warm-up only: random actions fill the buffer, no update yet
     return model, config
 

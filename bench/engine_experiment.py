@@ -7,7 +7,7 @@ a 2 x 64 critic) at a chosen budget, score every agent on the grid test cases, t
     python -m bench.engine_experiment report DIR
 
 `train` keeps one run directory per seed under DIR/<engine>-N<steps>/ (batched: one batch of all
-seeds, hpo.batched.train_batched; sb3: one seed after the other, hpo.training.train) and appends
+seeds, hpo.agents.batched.train_batched; sb3: one seed after the other, hpo.agents.training.train) and appends
 one row per scored agent to DIR/results.csv. `report` prints, per budget, engine and method, the
 median, IQM (scipy.stats.trim_mean 0.25) and the per-seed values of each metric, SEC's change of
 the median against DDPG, and where both engines trained a method at one budget, the Mann-Whitney
@@ -30,17 +30,17 @@ METRICS = ("mean_reward", "mean_reward_noise_free", "rms_error")
 
 
 def train(method: str, engine: str, steps: int, seeds: list[int], out: Path) -> None:
-    from hpo import batched
-    from hpo.evaluation import evaluate_model, load_agent
-    from hpo.runs import run_id
-    from hpo.schema import read_run_file
-    from hpo.training import train as train_sb3
+    from hpo.agents.batched import training as batched_training
+    from hpo.agents.evaluation import evaluate_model, load_agent
+    from hpo.agents.rundir import run_id
+    from hpo.agents.runfile import read_run_file
+    from hpo.agents.training import train as train_sb3
 
     spec = read_run_file(RUN_FILES[method], steps=steps)
     folder = out / f"{engine}-N{steps}"
     start = time.perf_counter()
     if engine == "batched":
-        paths = batched.train_batched(spec, seeds, folder, progress=True)
+        paths = batched_training.train_batched(spec, seeds, folder, progress=True)
     else:
         paths = []
         for seed in seeds:
@@ -92,7 +92,7 @@ def report(out: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from hpo.sweeps import parse_seeds
+    from hpo.agents.schema import parse_seeds
 
     parser = argparse.ArgumentParser(prog="python -m bench.engine_experiment", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)

@@ -2,9 +2,9 @@
 
 Trains K seeds of each method from the small-budget run files (studies/runs/small_grid_sec.yaml and
 studies/runs/small_grid_ddpg.yaml: the paper's configuration with a 2 x 64 critic), scores each agent
-on the grid steady-state test case (SPEC section 5: 20 loads x 500 steps, skip 100, measured and
+on the grid steady-state test case (docs/evaluation.md: 20 loads x 500 steps, skip 100, measured and
 noise-free), and prints every value with the medians and interquartile means. Small budgets give
-bimodal SEC results (SPEC section 8), hence several seeds and robust aggregates.
+bimodal SEC results (docs/evaluation.md, cost), hence several seeds and robust aggregates.
 
 Agents are kept under --out (one run directory per method and seed); a rerun resumes unfinished
 runs and only re-scores finished ones.
@@ -26,10 +26,10 @@ RUN_FILES = {"sec-ddpg": STUDIES / "small_grid_sec.yaml", "ddpg": STUDIES / "sma
 
 
 def train_and_score(method: str, seed: int, steps: int | None, out: Path) -> dict:
-    from hpo.evaluation import evaluate_model
-    from hpo.schema import read_run_file
-    from hpo.runs import run_id
-    from hpo.training import train
+    from hpo.agents.evaluation import evaluate_model
+    from hpo.agents.rundir import run_id
+    from hpo.agents.runfile import read_run_file
+    from hpo.agents.training import train
 
     spec = read_run_file(RUN_FILES[method], steps=steps)
     run_dir = out / f"N{spec.steps}" / run_id(spec, seed)

@@ -1,4 +1,4 @@
-"""Test cases: fixed, seeded episodes that score any controller (SPEC section 5).
+"""Test cases: fixed, seeded episodes that score any controller (docs/evaluation.md).
 
 A controller is a callable from the observation of the env it sees to an action, with an
 optional `reset()` (called at every episode start) and an optional `wrap_env(env) -> env`

@@ -1,8 +1,9 @@
-"""The grid env and the agent wrappers batched over K environments (issue 12).
+"""The grid env and the agent wrappers batched over K environments.
 
-The single-env classes are the specification; each class here is the batched form of one of
-them, line for line, and tests/test_batched.py checks that K single envs fed the same actions
-give the same numbers:
+The math is shared with the single-env classes (pure functions over trailing axes: the frame
+changes and measurement of envs.grid.env, the SEC step, reward and features of envs.wrappers);
+each class here holds the state of K envs as one array with a leading env axis, and
+tests/test_batched.py checks that K single envs fed the same actions give the same numbers:
 
     VectorGridEnv            envs.grid.env.GridEnv (step and measurement; reset IS GridEnv.reset)
     VectorSecWrapper         envs.wrappers.SecWrapper
@@ -13,8 +14,8 @@ infos`, `step(actions) -> obs, rewards, terminations, truncations, infos`, infos
 arrays) without autoreset: the episodes of one batch have the same length, so they all end at
 the same step and the caller resets them together.
 
-The drive benchmark steps gym-electric-motor's ODE solver one env at a time; it has no batched
-form here (the batched trainer refuses it).
+The drive's batched env is envs.drive.vector.VectorDriveEnv (the exact plant); the batched
+trainer does not take the drive yet.
 """
 from __future__ import annotations
 
@@ -24,11 +25,11 @@ import gymnasium as gym
 import numpy as np
 
 from envs.errors import InputError
-from envs.grid.env import GridEnv, voltage_tracking_reward
+from envs.grid.env import GridEnv, measure, modulation_abc, rotate
 from envs.grid.frames import park_matrices
 from envs.grid.plant import GridPlant
 from envs.plant import clip_unit
-from envs.wrappers import SecConfig, penalty_scale
+from envs.wrappers import SecConfig, sec_reward, sec_step, tracking_features
 
 
 def check_actions(actions: np.ndarray, space: gym.spaces.Box, num_envs: int, who: str) -> np.ndarray:
@@ -43,18 +44,14 @@ def check_actions(actions: np.ndarray, space: gym.spaces.Box, num_envs: int, who
     return actions
 
 
-def _rotate(matrix: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """matrix @ x_k for every row x_k, with the single env's matrix-vector product (bit for bit)."""
-    return np.matmul(matrix, x[..., None])[..., 0]
-
-
 class VectorGridEnv:
     """K `GridEnv`s of one configuration stepped as one batch over a batched `GridPlant`.
 
     Each env keeps what is its own: `GridEnv.reset` draws its initial state and its load and
     noise streams (so a batch reset with seed s is exactly a single env's reset with seed s),
     and its load source gives its R_load each step. (This class reads GridEnv's private
-    noise stream and step angle: it is GridEnv's batched twin and moves with it.) The physics, the frames, the measurement
+    noise stream and step angle: it is GridEnv's batched twin and moves with it.) The physics, the
+    frames, the measurement
     and the reward are computed for all K at once, as in `GridEnv.step` and `GridEnv._measure`.
     """
 
@@ -114,13 +111,13 @@ class VectorGridEnv:
 
     def saturate(self, u_dq0: np.ndarray) -> np.ndarray:
         """GridEnv.saturate for each row: per-phase clip in abc, seen back in dq0."""
-        return _rotate(self._park, clip_unit(_rotate(self._inverse_park, u_dq0)))
+        return rotate(self._park, modulation_abc(u_dq0, self._inverse_park))
 
     def step(self, actions: np.ndarray):
         if self.steps >= self.episode_steps:
             raise InputError("VectorGridEnv.step after the episodes ended; reset first")
         actions = check_actions(actions, self.single_action_space, self.num_envs, "VectorGridEnv")
-        m_abc = clip_unit(_rotate(self._inverse_park, actions))
+        m_abc = modulation_abc(actions, self._inverse_park)
         applied, self.pending_m_abc = self.pending_m_abc, m_abc
         r_load = np.array([env.load.next_ohm() for env in self.envs])
         self.plant.step(applied, r_load[:, None])  # one balanced load per env, on all 3 phases
@@ -134,26 +131,8 @@ class VectorGridEnv:
         return obs, reward, np.zeros(self.num_envs, dtype=bool), truncated, info
 
     def _measure(self) -> tuple[np.ndarray, dict]:
-        p = self.params
-        v_abc_measured = self.plant.v_abc
-        if self.noise:
-            v_abc_measured = v_abc_measured + self._noise_v[:, self.steps - 1]
-        signals_dq0 = np.stack([v_abc_measured, self.plant.v_abc, self.plant.i_abc], axis=1) @ self._park.T
-        v_dq0_measured, v_dq0, i_dq0 = signals_dq0[:, 0], signals_dq0[:, 1], signals_dq0[:, 2]
-        v_ref = np.broadcast_to(self.v_ref_dq0, v_dq0.shape)
-        obs = np.concatenate([i_dq0 / p.i_lim, v_dq0_measured / p.v_lim, v_ref / p.v_lim], axis=1).astype(np.float32)
-        rewards = voltage_tracking_reward(self.v_ref_dq0, signals_dq0[:, :2], p.v_lim, 0.0)
-        info = {
-            "i_dq0": i_dq0, "v_dq0": v_dq0, "v_measured_dq0": v_dq0_measured, "v_ref_dq0": v_ref,
-            "reward_task": rewards[:, 0], "reward_noise_free": rewards[:, 1],
-            "tracking_error": self.v_ref_dq0 - v_dq0,
-        }
-        return obs, info
-
-
-def action_penalties(u: np.ndarray, kappa: float, gamma: float) -> np.ndarray:
-    """envs.wrappers.action_penalty for each row of u: -kappa (1 - gamma)/m sum_i sqrt(|u_i|)."""
-    return -kappa * (1.0 - gamma) / u.shape[-1] * np.sqrt(np.abs(u)).sum(axis=-1)
+        noise = self._noise_v[:, self.steps - 1] if self.noise else None
+        return measure(self.plant.v_abc, self.plant.i_abc, noise, self._park, self.v_ref_dq0, self.params)
 
 
 class VectorSecWrapper:
@@ -187,24 +166,17 @@ class VectorSecWrapper:
         return obs, info
 
     def step(self, actions: np.ndarray):
-        c, m = self.config, self.m
         actions = clip_unit(check_actions(actions, self.single_action_space, self.num_envs, "VectorSecWrapper"))
-        u_p, u_i = actions[:, :m], actions[:, m:]
-        self.zeta = self.zeta + c.integrator_gain * u_i
-        u = u_p + self.zeta
-        u_applied = self._saturate(u) if self._saturate is not None else np.clip(u, self._low, self._high)
-        self.zeta = self.zeta + c.anti_windup_gain * (u_applied - u)  # anti-windup, zero unless saturated
+        u_p, u_i, u_applied, self.zeta = sec_step(self.zeta, actions, self.config, self._apply_limit)
         obs, reward, terminated, truncated, info = self.venv.step(u_applied)
-
-        kappa_p = penalty_scale(c.penalty_p, c.penalty_p_decay_start, c.total_steps, self.training_step)
-        kappa_i = penalty_scale(c.penalty_i, c.penalty_i_decay_start, c.total_steps, self.training_step)
-        penalty_p = action_penalties(u_p, kappa_p, c.gamma)
-        penalty_i = action_penalties(u_i, kappa_i, c.gamma)
-        reward = (reward + penalty_p + penalty_i) / (1.0 + kappa_p + kappa_i)
+        reward, penalty_p, penalty_i = sec_reward(reward, u_p, u_i, self.config, self.training_step)
         self.training_step += 1
         info.update(penalty_p=penalty_p, penalty_i=penalty_i, zeta=self.zeta.copy(),
                     u_applied=u_applied, action_memory=np.concatenate([u_p, self.zeta], axis=1))
         return obs, reward, terminated, truncated, info
+
+    def _apply_limit(self, u: np.ndarray) -> np.ndarray:
+        return self._saturate(u) if self._saturate is not None else np.clip(u, self._low, self._high)
 
 
 class VectorTrackingFeatures:
@@ -247,12 +219,7 @@ class VectorTrackingFeatures:
         return self._features(obs), reward, terminated, truncated, info
 
     def _features(self, obs: np.ndarray) -> np.ndarray:
-        r = self.r
-        y, y_ref = obs[:, -2 * r: -r], obs[:, -r:]
-        features = np.concatenate([obs, (y_ref - y) / 2.0, self._memory, self._past], axis=1).astype(np.float32)
-        if self.xi:
-            # shift in the current measurement: it is "past" from the next step on
-            self._past = np.concatenate([y, self._past[:, :-r]], axis=1)
+        features, self._past = tracking_features(obs, self._memory, self._past, self.r)
         return features
 
 

@@ -1,14 +1,19 @@
-"""Feature and SEC wrappers (SPEC section 1); both are plant-agnostic.
+"""Feature and SEC wrappers (docs/sec.md); both are plant-agnostic.
 
 They wrap any env that follows the plant contract (envs.plant): observation ending with y then
 y*, optional `saturate(u) -> u_applied` (otherwise the action box is the limit).
 
 Agent stacks:  SEC-DDPG  TrackingFeatures(SecWrapper(plant))
                DDPG      TrackingFeatures(plant)
+
+The math is pure functions over the trailing axis (`sec_step`, `sec_reward`, `action_penalty`,
+`tracking_features`), shared with the batched wrappers of envs.vector, whose leading axis is the
+env: the wrappers here and there only hold the state.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import gymnasium as gym
 import numpy as np
@@ -21,7 +26,7 @@ from envs.plant import check_action, clip_unit
 class SecConfig:
     """SEC parameters; the decay starts are fractions of the training budget `total_steps`.
 
-    No defaults: the hyperparameter schema (hpo/schema.py) is their one home.
+    No defaults: the hyperparameter schema (hpo/agents/schema.py) is their one home.
     """
 
     integrator_gain: float                 # T_I
@@ -46,9 +51,52 @@ def penalty_scale(kappa: float, decay_start: float, total_steps: int, step: int)
     return kappa * (total_steps - step) / (total_steps - k0)
 
 
-def action_penalty(u: np.ndarray, kappa: float, gamma: float) -> float:
-    """SEC penalty r_q = -kappa (1 - gamma)/m sum_i sqrt(|u_q,i|)  (paper eq. sec_reward)."""
-    return float(-kappa * (1.0 - gamma) / u.size * np.sqrt(np.abs(u)).sum())
+def penalty_weights(config: SecConfig | None, step: int) -> tuple[float, float]:
+    """(kappa_P(k), kappa_I(k)) at training step k; (0, 0) without SEC."""
+    if config is None:
+        return 0.0, 0.0
+    return (penalty_scale(config.penalty_p, config.penalty_p_decay_start, config.total_steps, step),
+            penalty_scale(config.penalty_i, config.penalty_i_decay_start, config.total_steps, step))
+
+
+def action_penalty(u: np.ndarray, kappa: float, gamma: float) -> np.ndarray:
+    """SEC penalty r_q = -kappa (1 - gamma)/m sum_i sqrt(|u_q,i|) over the last axis (paper eq. sec_reward)."""
+    return -kappa * (1.0 - gamma) / u.shape[-1] * np.sqrt(np.abs(u)).sum(axis=-1)
+
+
+def sec_step(zeta: np.ndarray, action: np.ndarray, config: SecConfig,
+             saturate: Callable[[np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One SEC step on `action` = [u_P, u_I] (last axis 2m): (u_P, u_I, the applied action, zeta+).
+
+    zeta += T_I u_I; u = u_P + zeta; the plant gets sat(u); zeta += T_AW (sat(u) - u)."""
+    m = zeta.shape[-1]
+    u_p, u_i = action[..., :m], action[..., m:]
+    zeta = zeta + config.integrator_gain * u_i
+    u = u_p + zeta
+    u_applied = saturate(u)
+    zeta = zeta + config.anti_windup_gain * (u_applied - u)  # anti-windup, zero unless saturated
+    return u_p, u_i, u_applied, zeta
+
+
+def sec_reward(reward: np.ndarray | float, u_p: np.ndarray, u_i: np.ndarray, config: SecConfig,
+               step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(r, r_P, r_I) at training step k: r = (r_task + r_P + r_I) / (1 + kappa_P(k) + kappa_I(k))."""
+    kappa_p, kappa_i = penalty_weights(config, step)
+    penalty_p = action_penalty(u_p, kappa_p, config.gamma)
+    penalty_i = action_penalty(u_i, kappa_i, config.gamma)
+    return (reward + penalty_p + penalty_i) / (1.0 + kappa_p + kappa_i), penalty_p, penalty_i
+
+
+def tracking_features(obs: np.ndarray, memory: np.ndarray, past: np.ndarray,
+                      n_tracked: int) -> tuple[np.ndarray, np.ndarray]:
+    """phi = [plant obs, e = (y* - y)/2, action memory, past y] (float32) over the last axis, and the
+    past measurements shifted by the current one (it is "past" from the next step on)."""
+    r = n_tracked
+    y, y_ref = obs[..., -2 * r: -r], obs[..., -r:]
+    features = np.concatenate([obs, (y_ref - y) / 2.0, memory, past], axis=-1).astype(np.float32)
+    if past.shape[-1]:
+        past = np.concatenate([y, past[..., :-r]], axis=-1)
+    return features, past
 
 
 class SecWrapper(gym.Wrapper):
@@ -83,24 +131,17 @@ class SecWrapper(gym.Wrapper):
         return obs, info
 
     def step(self, action: np.ndarray):
-        c = self.config
         action = clip_unit(check_action(action, self.action_space, "SecWrapper"))
-        u_p, u_i = action[: self.m], action[self.m:]
-        self.zeta = self.zeta + c.integrator_gain * u_i
-        u = u_p + self.zeta
-        u_applied = self._saturate(u) if self._saturate is not None else np.clip(u, self._low, self._high)
-        self.zeta = self.zeta + c.anti_windup_gain * (u_applied - u)  # anti-windup, zero unless saturated
+        u_p, u_i, u_applied, self.zeta = sec_step(self.zeta, action, self.config, self._apply_limit)
         obs, reward, terminated, truncated, info = self.env.step(u_applied)
-
-        kappa_p = penalty_scale(c.penalty_p, c.penalty_p_decay_start, c.total_steps, self.training_step)
-        kappa_i = penalty_scale(c.penalty_i, c.penalty_i_decay_start, c.total_steps, self.training_step)
-        penalty_p = action_penalty(u_p, kappa_p, c.gamma)
-        penalty_i = action_penalty(u_i, kappa_i, c.gamma)
-        reward = (reward + penalty_p + penalty_i) / (1.0 + kappa_p + kappa_i)
+        reward, penalty_p, penalty_i = sec_reward(reward, u_p, u_i, self.config, self.training_step)
         self.training_step += 1
-        info.update(penalty_p=penalty_p, penalty_i=penalty_i, zeta=self.zeta.copy(),
+        info.update(penalty_p=float(penalty_p), penalty_i=float(penalty_i), zeta=self.zeta.copy(),
                     u_applied=u_applied, action_memory=np.concatenate([u_p, self.zeta]))
-        return obs, reward, terminated, truncated, info
+        return obs, float(reward), terminated, truncated, info
+
+    def _apply_limit(self, u: np.ndarray) -> np.ndarray:
+        return self._saturate(u) if self._saturate is not None else np.clip(u, self._low, self._high)
 
 
 class TrackingFeatures(gym.Wrapper):
@@ -135,10 +176,5 @@ class TrackingFeatures(gym.Wrapper):
         return self._features(obs), reward, terminated, truncated, info
 
     def _features(self, obs: np.ndarray) -> np.ndarray:
-        r = self.r
-        y, y_ref = obs[-2 * r: -r], obs[-r:]
-        features = np.concatenate([obs, (y_ref - y) / 2.0, self._memory, self._past]).astype(np.float32)
-        if self.xi:
-            # shift in the current measurement: it is "past" from the next step on
-            self._past = np.concatenate([y, self._past[:-r]])
+        features, self._past = tracking_features(obs, self._memory, self._past, self.r)
         return features

@@ -61,7 +61,8 @@ def reproducibility_card(card: Mapping[str, Any], title: str = "Reproducibility 
         lines.append(f"- {NOT_RECORDED}")
     lines += ["", "## Software", "", f"- git revision: `{card.get('git_revision', NOT_RECORDED)}`"]
     versions = card.get("versions")
-    lines += [f"- {name} {version}" for name, version in versions.items()] if versions else [f"- packages: {NOT_RECORDED}"]
+    lines += ([f"- {name} {version}" for name, version in versions.items()] if versions
+              else [f"- packages: {NOT_RECORDED}"])
     return "\n".join(lines) + "\n"
 
 

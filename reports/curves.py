@@ -1,6 +1,6 @@
 """Learning curves: per-episode mean task reward over env steps, mean +- band per method.
 
-Input: `{method: [curve DataFrame per seed]}`, each curve as `hpo.training` writes it (one row per
+Input: `{method: [curve DataFrame per seed]}`, each curve as `hpo.agents.training` writes it (one row per
 finished training episode; `step` = env steps done when the episode ended, `reward_task` = its
 per-step mean task reward, gamma 0 and no SEC penalties). Runs of unequal length (a run still
 going, or one that stopped) are put on one common step grid by linear interpolation inside each
@@ -54,7 +54,8 @@ def align_on_grid(curves: Sequence[pd.DataFrame], grid: np.ndarray, y: str = "re
     return aligned
 
 
-def mean_and_band(aligned: np.ndarray, band: Band = "std", seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def mean_and_band(aligned: np.ndarray, band: Band = "std",
+                  seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per grid point over the runs covering it: (mean, band low, band high, runs covering).
     The band is NaN where fewer than 2 runs cover a point (no spread to show)."""
     _check_band(band)

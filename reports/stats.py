@@ -1,7 +1,7 @@
 """Seed statistics of a sweep (one metric value per seed): robust aggregates, bootstrap CIs and the
 SEC-vs-DDPG comparisons the paper lacked.
 
-All metrics are rewards (<= 0, higher is better; SPEC section 5). Bootstrap intervals are the
+All metrics are rewards (<= 0, higher is better; docs/evaluation.md). Bootstrap intervals are the
 percentile intervals of scipy.stats.bootstrap, as rliable reports them; resampling is seeded.
 Functions return None where a value does not exist (too few seeds); the tables say why.
 """

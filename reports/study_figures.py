@@ -1,7 +1,7 @@
 """Figures of one HPO study (optuna.visualization.matplotlib) and of the configurations a sweep
 re-validated: their tuning score against the scores of fresh test seeds.
 
-The study figures take an `optuna.Study` opened by `hpo.storage`; each returns a `Missing` with
+The study figures take an `optuna.Study` opened by `hpo.execution.storage`; each returns a `Missing` with
 the reason where the study cannot show it yet (too few complete trials, no intermediate values).
 """
 from __future__ import annotations

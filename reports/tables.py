@@ -33,11 +33,13 @@ ONE_SEED = "n/a (fewer than 2 seeds)"
 NO_PI = "n/a (no PI result)"
 NO_PAIR = "n/a (no seed finished by both)"
 
-# The case the paper picks its best agents on (its validation case, SPEC section 7), per benchmark.
+# The case the paper picks its best agents on (its validation case, docs/evaluation.md, the paper's numbers), per
+# benchmark.
 PAPER_SELECTION_CASE: dict[str, str] = {"grid": "validation", "drive": "references"}
 
-# SPEC section 7 (the paper's result tables): best SEC, best DDPG, PI per test case of this tool.
-# The paper's load-step / reference-change rows are left out: their windows are unknown (SPEC 5).
+# docs/evaluation.md, the paper's numbers (the paper's result tables): best SEC, best DDPG, PI per test case of this
+# tool.
+# The paper's load-step / reference-change rows are left out: their windows are unknown (docs/evaluation.md).
 PAPER_RESULTS: dict[str, dict[str, tuple[float, float, float]]] = {
     "grid": {"validation": (-0.0322, -0.0572, -0.0332), "steady-state": (-0.0273, -0.0528, -0.0276)},
     "drive": {"references": (-0.0745, -0.1443, -0.0371), "steady-state": (-0.0473, -0.1236, -0.0002)},

@@ -75,7 +75,8 @@ def timeseries_figure(traces: Mapping[str, pd.DataFrame], signals: Sequence, win
     lines = grid[0][0].get_lines()
     references = [line for line in lines if line.get_label().endswith("(reference)")]
     figure.legend(handles=[line for line in lines if line not in references] + references[:1],
-                  labels=[name for name, _, _ in signals] + ["reference"] * bool(references), loc="outside lower center",
+                  labels=[name for name, _, _ in signals] + ["reference"] * bool(references),
+                  loc="outside lower center",
                   ncol=len(signals) + 1, fontsize=8)
     if title:
         figure.suptitle(title)

@@ -3,20 +3,11 @@ import os
 
 import pytest
 
+from helpers import CHROMIUM, install_chromium
 from postgres_server import PostgresServer, Unavailable
 
 # one torch/BLAS thread per test process: the suite runs on 2 cores
 os.environ.setdefault("OMP_NUM_THREADS", "1")
-
-SHARED_DATA = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data")
-
-
-@pytest.fixture
-def shared_data_dir():
-    if not os.path.isdir(SHARED_DATA):
-        pytest.skip("../shared/data is not beside this checkout")
-    return SHARED_DATA
-
 
 @pytest.fixture
 def sec_config():
@@ -24,7 +15,7 @@ def sec_config():
     import dataclasses
 
     from envs.wrappers import SecConfig
-    from hpo.schema import paper_config
+    from hpo.agents.schema import paper_config
 
     paper = paper_config("grid", "sec-ddpg")
 
@@ -53,3 +44,13 @@ _databases = itertools.count()
 def postgres_url(postgres_server):
     """The URL of a new empty database on the session's server, one per test."""
     return postgres_server.create_database(f"test_{next(_databases)}")
+
+
+@pytest.fixture(scope="session")
+def chromium():
+    """/usr/bin/chromium, installed with apt-get where it is missing and the tests run as root."""
+    if not CHROMIUM.exists():
+        why = install_chromium()
+        if why:
+            pytest.skip(f"headless Chromium not available: {why}")
+    return CHROMIUM

@@ -1,4 +1,4 @@
-"""The batched multi-seed engine (hpo.batched, envs.vector) against its specification: the
+"""The batched multi-seed engine (hpo.agents.batched, envs.vector) against its specification: the
 single envs and stable-baselines3's DDPG. Tiny networks, a few hundred steps.
 
 Tolerance of the agent comparisons: FLOAT32 (atol 1e-6, rtol 1e-5 on parameters of size
@@ -6,8 +6,13 @@ Tolerance of the agent comparisons: FLOAT32 (atol 1e-6, rtol 1e-5 on parameters 
 summation order inside a matrix product (which BLAS kernel torch picks for a batched product,
 on another CPU or a GPU), i.e. a few float32 ulps (1.2e-7 relative) per product, which Adam's
 normalised steps (each at most ~lr = 3.75e-4) carry over 100-500 updates without amplifying
-them to more than ~1e-6. On the development CPU the update comparisons come out bit for bit
-(0.0); the full training runs differ by ~1e-7 (the actor's single-row rollout product).
+them to more than ~1e-6. The engine pads every width to a multiple of 16 (a seed's numbers then
+do not depend on its batch), which changes the summation order of the products against SB3's
+unpadded ones: on the development CPU 100 updates differ by 2.9e-7, the whole training runs by
+~1e-7.
+
+Within the engine there is no tolerance: a seed trained alone and inside a batch, at any slot,
+is the same agent bit for bit (torch.equal), over thousands of steps.
 """
 import numpy as np
 import pytest
@@ -20,12 +25,18 @@ from envs.errors import InputError
 from envs.grid.env import GridEnv
 from envs.registry import get_test_case
 from envs.wrappers import SecConfig
-from hpo import batched, evaluation, schema
-from hpo.cli import main
-from hpo.runs import RunDirectory, read_run_record, run_id
-from hpo.training import CURVE_COLUMNS, train
+from hpo.agents import evaluation, schema
+from hpo.agents.batched import evaluation as batched_evaluation
+from hpo.agents.batched import learner as batched_learner
+from hpo.agents.batched import networks as batched_networks
+from hpo.agents.batched import training as batched_training
+from hpo.agents.curve import CURVE_COLUMNS
+from hpo.agents.rundir import RunDirectory, read_run_record, run_id
+from hpo.agents.training import train
+from hpo.cli.main import main
 
-FLOAT32 = dict(atol=1e-6, rtol=1e-5)
+from helpers import FLOAT32
+
 # the curve's columns that the seed fixes (not the wall time); the losses are float32 network
 # outputs, means of terms ~100x larger than the result: FLOAT32 on them
 LOSS_COLUMNS = ["actor_loss", "critic_loss"]
@@ -99,14 +110,15 @@ def test_vector_env_refuses_bad_actions_and_mixed_envs():
 # --- the engine against SB3 -------------------------------------------------------------------------
 
 def plain_forward(net, x, flat):
-    """The network's forward as plain torch ops on the layers of `flat` (autograd's reference)."""
+    """The network's forward as plain torch ops on the padded layers of `flat` (autograd's
+    reference): the input zero-padded, the real outputs sliced off."""
     params = net.tensors(flat)
+    x = torch.nn.functional.pad(x, (0, params[0].shape[2] - x.shape[-1]))
     for j in range(len(params) // 2):
-        w, b = params[2 * j], params[2 * j + 1]
-        x = (torch.baddbmm(b[:, :, None], w, x.transpose(1, 2)).transpose(1, 2) if w.shape[1] == 1
-             else torch.baddbmm(b[:, None, :], x, w.transpose(1, 2)))
+        x = torch.baddbmm(params[2 * j + 1][:, None, :], x, params[2 * j].transpose(1, 2))
         if j < len(params) // 2 - 1:
             x = torch.nn.functional.leaky_relu(x, net.slope)
+    x = x[..., :net.out_features]
     return torch.tanh(x) if net.squash else x
 
 
@@ -119,7 +131,7 @@ def test_stacked_network_backward_equals_autograd_through_plain_ops(squash, out)
     g = torch.Generator().manual_seed(0)
     weights = [torch.randn(k, b, a, generator=g) / a ** 0.5 for a, b in zip(sizes, sizes[1:])]
     biases = [torch.randn(k, b, generator=g) * 0.1 for b in sizes[1:]]
-    net = batched.StackedMLP([f"l{j}" for j in range(3)], weights, biases, slope, squash)
+    net = batched_networks.StackedMLP([f"l{j}" for j in range(3)], weights, biases, slope, squash)
     x = torch.randn(k, batch, sizes[0], generator=g)
     upstream = torch.randn(k, batch, out, generator=g)
 
@@ -140,17 +152,19 @@ def test_stacked_network_backward_equals_autograd_through_plain_ops(squash, out)
     assert net.backward(upstream, saved) is None and torch.equal(net.grad, flat.grad)
 
 
+@pytest.mark.slow
 def test_engine_update_gradients_equal_autograd_of_the_losses():
     # SB3's losses through autograd (the networks as plain ops of their stacked layers) against
     # the engine's written-out gradients of one update, bit for bit, for the critic and the actor;
     # a batch of 37 rows, so that 1 / N is not a power of two (it rounds)
     spec = tiny_spec(steps=10_000, batch_size=37)
-    learner = batched.BatchedTD3([batched.build_sb3_model(spec, seed, "cpu") for seed in (0, 1)], spec.config)
+    learner = batched_learner.BatchedTD3([batched_training.build_sb3_model(spec, seed, "cpu") for seed in (0, 1)],
+                                         spec.config)
     g = torch.Generator().manual_seed(3)
     k, batch = 2, spec.config["batch_size"]
-    obs_dim = learner.critics[0].shapes[0][2] - learner.actor.shapes[-1][1]
+    obs_dim = learner.actor.in_features
     obs, next_obs = torch.randn(k, batch, obs_dim, generator=g), torch.randn(k, batch, obs_dim, generator=g)
-    actions = torch.rand(k, batch, learner.actor.shapes[-1][1], generator=g) * 2 - 1
+    actions = torch.rand(k, batch, learner.actor.out_features, generator=g) * 2 - 1
     dones = (torch.rand(k, batch, 1, generator=g) < 0.2).float()
     rewards = torch.rand(k, batch, 1, generator=g) * -0.1
 
@@ -177,15 +191,15 @@ def test_engine_update_gradients_equal_autograd_of_the_losses():
 def test_engine_updates_match_sb3_ddpg():
     """K = 1, the same initial weights, replay contents and minibatch indices: 100 updates."""
     spec = tiny_spec(steps=10_000)
-    model = batched.build_sb3_model(spec, seed=4, device="cpu")
-    learner = batched.BatchedTD3([model], spec.config)   # copies the initial weights
+    model = batched_training.build_sb3_model(spec, seed=4, device="cpu")
+    learner = batched_learner.BatchedTD3([model], spec.config)   # copies the initial weights
 
     rng = np.random.default_rng(1)
     n, obs_dim, action_dim = 500, model.observation_space.shape[0], model.action_space.shape[0]
     data = dict(obs=rng.normal(size=(n, obs_dim)), next_obs=rng.normal(size=(n, obs_dim)),
                 actions=rng.uniform(-1, 1, (n, action_dim)), rewards=rng.uniform(-0.1, 0, n),
                 dones=(rng.random(n) < 0.1).astype(float))
-    buffer = batched.BatchedReplayBuffer(1, n, obs_dim, action_dim, "cpu")
+    buffer = batched_learner.BatchedReplayBuffer(1, n, obs_dim, action_dim, "cpu")
     for j in range(n):
         model.replay_buffer.add(data["obs"][j], data["next_obs"][j], data["actions"][j], data["rewards"][j:j + 1],
                                 data["dones"][j:j + 1], [{}])
@@ -204,29 +218,86 @@ def test_engine_updates_match_sb3_ddpg():
     assert model._n_updates == learner.n_updates == 100
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method, algo", [("sec-ddpg", "ddpg"), ("ddpg", "ddpg"), ("sec-ddpg", "td3")])
 def test_engine_training_reproduces_sb3_training(method, algo):
     """The whole loop with K = 1 (warm-up, OU noise, truncation, lr and SEC schedules, TD3's
     twin critics, delay and target noise): 600 steps, 500 gradient steps, against
-    hpo.training.train with the same seed."""
+    hpo.agents.training.train with the same seed."""
     spec = schema.RunSpec("grid", method, algo, 600, dict(TINY))
     reference = train(spec, seed=3, progress=False)
-    engine = batched.fit_batched(spec, [3])
+    engine = batched_training.fit_batched(spec, [3])
     assert_same_parameters(reference.model.policy.state_dict(), engine.learner.policy_state_dict(0))
     curve = engine.curves.frame(0)
     assert len(curve) == 6 and curve["critic_loss"].notna().any()
     assert_same_curve(curve, reference.curve)
 
 
-def test_a_seed_trained_in_a_batch_equals_the_seed_trained_alone():
-    spec = tiny_spec()
-    together = batched.fit_batched(spec, [0, 1, 2, 3])
-    alone = batched.fit_batched(spec, [2])
-    assert_same_parameters(alone.learner.policy_state_dict(0), together.learner.policy_state_dict(2))
-    assert_same_curve(together.curves.frame(2), alone.curves.frame(0))
+# a small but real configuration: odd widths everywhere (33 observations, 6 actions, a 25-wide
+# actor, the critic's one output), the sizes whose products MKL rounds differently by batch
+# count and slot unless the engine pads them
+INVARIANCE = {"actor_layers": 2, "actor_neurons": 25, "critic_layers": 2, "critic_neurons": 64,
+              "batch_size": 32, "episode_steps": 500, "learning_starts": 100, "train_freq": 2}
+
+
+def assert_identical_agents(alone: batched_training.BatchedTraining, k_alone: int,
+                            together: batched_training.BatchedTraining,
+                            k_together: int) -> None:
+    """Bit for bit: parameters, both optimisers' moments and the learning curve (not its wall time)."""
+    expected, actual = alone.learner.policy_state_dict(k_alone), together.learner.policy_state_dict(k_together)
+    assert expected.keys() == actual.keys()
+    assert all(torch.equal(expected[key], actual[key]) for key in expected)
+    for name in ("actor", "critic"):
+        templates = [batched_training.build_sb3_model(run.spec, run.seeds[k], "cpu").policy.get_submodule(name)
+                     for run, k in ((alone, k_alone), (together, k_together))]
+        states = [batched_networks.optimizer_state(getattr(run.learner, f"{name}_optimizer"),
+                                          [run.learner.actor] if name == "actor" else run.learner.critics, k,
+                                          template.optimizer.state_dict())["state"]
+                  for (run, k), template in zip(((alone, k_alone), (together, k_together)), templates)]
+        assert states[0].keys() == states[1].keys()
+        for index, moments in states[0].items():
+            assert all(torch.equal(value, states[1][index][key]) for key, value in moments.items()), (name, index)
+    columns = [column for column in CURVE_COLUMNS if column != "wall_s"]
+    expected_curve, actual_curve = alone.curves.frame(k_alone)[columns], together.curves.frame(k_together)[columns]
+    assert expected_curve.equals(actual_curve)
+
+
+@pytest.mark.slow
+def test_a_seed_trained_alone_is_bit_for_bit_the_seed_trained_in_a_batch():
+    """5000 env steps (4900 gradient steps): training amplifies a last-bit difference of one
+    product into visibly different agents well before that (0.65 apart with unpadded widths)."""
+    spec = schema.RunSpec("grid", "sec-ddpg", "ddpg", 5000, dict(INVARIANCE))
+    alone = batched_training.fit_batched(spec, [7])
+    together = batched_training.fit_batched(spec, [5, 6, 7])
+    assert_identical_agents(alone, 0, together, 2)
     # and the seeds of a batch are different agents
     first, third = together.learner.policy_state_dict(0), together.learner.policy_state_dict(2)
     assert not torch.allclose(first["actor.mu.0.weight"], third["actor.mu.0.weight"])
+
+
+@pytest.mark.parametrize("k, slot", [(2, 1), (3, 0), (3, 2), (8, 5)])
+def test_a_seeds_updates_do_not_depend_on_its_batch_size_or_slot(k, slot):
+    """30 updates of seed 7 on its own replay rows, alone and at `slot` of a batch of k seeds
+    (the others train on other rows), for minibatches of 1, 37 and 261 rows: bit for bit."""
+    spec = tiny_spec(steps=10_000, **INVARIANCE)
+    seeds = list(range(20, 20 + k - 1))
+    seeds.insert(slot, 7)
+    for batch_size in (1, 37, 261):
+        results = []
+        for batch in ([7], seeds):
+            models = [batched_training.build_sb3_model(spec, seed, "cpu") for seed in batch]
+            learner = batched_learner.BatchedTD3(models, spec.config)
+            g = torch.Generator().manual_seed(5)
+            n, obs_dim, action_dim = 400, learner.actor.in_features, learner.actor.out_features
+            rows = {seed: (torch.randn(n, obs_dim, generator=g), torch.rand(n, action_dim, generator=g) * 2 - 1,
+                           torch.randn(n, obs_dim, generator=g), (torch.rand(n, 1, generator=g) < 0.1).float(),
+                           -torch.rand(n, 1, generator=g)) for seed in sorted(set(seeds))}
+            rng = np.random.RandomState(3)
+            for _ in range(30):
+                index = torch.as_tensor(rng.randint(0, n, batch_size))
+                learner.update(*(torch.stack([rows[seed][f][index] for seed in batch]) for f in range(5)))
+            results.append(learner.policy_state_dict(batch.index(7)))
+        assert all(torch.equal(results[0][key], results[1][key]) for key in results[0]), batch_size
 
 
 # --- run directories and batched evaluation -------------------------------------------------------------
@@ -234,9 +305,10 @@ def test_a_seed_trained_in_a_batch_equals_the_seed_trained_alone():
 @pytest.fixture(scope="module")
 def batch_runs(tmp_path_factory):
     spec = tiny_spec(steps=400)
-    return spec, batched.train_batched(spec, [0, 5], tmp_path_factory.mktemp("batch"), progress=False)
+    return spec, batched_training.train_batched(spec, [0, 5], tmp_path_factory.mktemp("batch"), progress=False)
 
 
+@pytest.mark.slow
 def test_each_seed_is_a_normal_run_directory(batch_runs):
     spec, paths = batch_runs
     assert [p.name for p in paths] == ["grid-sec-ddpg-ddpg-seed0", "grid-sec-ddpg-ddpg-seed5"]
@@ -256,25 +328,26 @@ def test_each_seed_is_a_normal_run_directory(batch_runs):
 def test_nothing_is_written_for_refused_input(tmp_path, batch_runs):
     spec, paths = batch_runs
     with pytest.raises(InputError, match="already holds a training run"):
-        batched.train_batched(spec, [5, 6], paths[0].parent, progress=False)
+        batched_training.train_batched(spec, [5, 6], paths[0].parent, progress=False)
     assert not (paths[0].parent / "grid-sec-ddpg-ddpg-seed6").exists()
     with pytest.raises(InputError, match="grid only"):
-        batched.train_batched(schema.RunSpec("drive", "sec-ddpg", "ddpg", 100), [0], tmp_path)
+        batched_training.train_batched(schema.RunSpec("drive", "sec-ddpg", "ddpg", 100), [0], tmp_path)
     with pytest.raises(InputError, match="ddpg, td3 only"):
-        batched.train_batched(schema.RunSpec("grid", "sec-ddpg", "sac", 100), [0], tmp_path)
+        batched_training.train_batched(schema.RunSpec("grid", "sec-ddpg", "sac", 100), [0], tmp_path)
     with pytest.raises(InputError, match="distinct"):
-        batched.train_batched(tiny_spec(), [1, 1], tmp_path)
+        batched_training.train_batched(tiny_spec(), [1, 1], tmp_path)
     with pytest.raises(InputError, match="device"):
-        batched.train_batched(tiny_spec(), [1], tmp_path, device="tpu")
+        batched_training.train_batched(tiny_spec(), [1], tmp_path, device="tpu")
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_batched_evaluation_equals_sequential_on_the_hpo_objective_set(batch_runs):
     spec, paths = batch_runs
     agent = evaluation.load_agent(paths[0])
     test_case = get_test_case("grid", "hpo")
     sequential = evaluation.evaluate_model(agent.model, agent.record, test_case)
-    together = batched.evaluate_batched(agent.model, agent.record, test_case)
+    together = batched_evaluation.evaluate_batched(agent.model, agent.record, test_case)
     assert together.mean_reward == pytest.approx(sequential.mean_reward, abs=1e-9, rel=0)
     assert together.mean_reward_noise_free == pytest.approx(sequential.mean_reward_noise_free, abs=1e-9, rel=0)
     assert together.rms_error == pytest.approx(sequential.rms_error, abs=1e-9, rel=0)
@@ -300,7 +373,8 @@ def test_cli_trains_the_seeds_as_one_batch_into_one_run_directory_each(tmp_path,
         assert run.status()["batch_seeds"] == [4, 5] and run.finished()
     # the seeds are the engine's: the CLI's seed-5 agent is fit_batched's seed 5
     agent = evaluation.load_agent(tmp_path / run_id(spec, 5))
-    assert_same_parameters(batched.fit_batched(spec, [5]).learner.policy_state_dict(0), agent.model.policy.state_dict())
+    assert_same_parameters(batched_training.fit_batched(spec, [5]).learner.policy_state_dict(0),
+                           agent.model.policy.state_dict())
 
 
 @pytest.mark.parametrize("args, message", [

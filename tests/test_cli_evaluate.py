@@ -7,13 +7,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from hpo.cli import main
+from hpo.cli.main import main
+
+from helpers import run_cli
 
 
-def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "hpo.cli", *args], capture_output=True, text=True)
-
-
+@pytest.mark.slow
 def test_evaluate_json_and_trace(tmp_path, capsys):
     trace = tmp_path / "trace.csv"
     assert main(["evaluate", "--env", "grid", "--controller", "pi", "--testcase", "steady-state",
@@ -27,7 +26,8 @@ def test_evaluate_json_and_trace(tmp_path, capsys):
     np.testing.assert_array_equal(frame["step"], np.arange(1, 10_001))
     np.testing.assert_allclose(frame["time_s"], frame["step"] * 1e-4, rtol=1e-12)
     assert "1,0.0001," in trace.read_text().splitlines()[1]
-    assert {"step", "reward_task", "v_d", "v_q", "v_0", "v_measured_d", "i_d", "r_load_ohm", "m_a"} <= set(frame.columns)
+    assert {"step", "reward_task", "v_d", "v_q", "v_0", "v_measured_d", "i_d", "r_load_ohm",
+            "m_a"} <= set(frame.columns)
     # the trace is the run: its rewards give the same metric
     blocks = frame["reward_task"].to_numpy().reshape(20, 500)[:, 100:].mean(axis=1).mean()
     assert blocks == pytest.approx(result["mean_reward"])
@@ -78,6 +78,7 @@ def test_user_load_profile_runs_like_validation(tmp_path, capsys):
     (["--testcase", "hpo", "--testcase", "steady-state", "--trace", "{tmp}/t.csv"],
      "--trace: one controller and one test case per trace"),
 ])
+@pytest.mark.slow
 def test_bad_input_gives_one_line_and_exit_2(tmp_path, args, message):
     (tmp_path / "bad.csv").write_text("step,r_load_ohm\n0,50\n1,-1\n")
     (tmp_path / "short_circuit.csv").write_text("step,r_load_ohm\n0,50\n1,1e-5\n")
@@ -99,12 +100,14 @@ def test_bad_input_gives_one_line_and_exit_2(tmp_path, args, message):
     (["episodes=two"], "episodes = 'two' must be an integer"),
     (["episodes=2", "episodes=3"], "--option episodes is given twice"),
 ])
+@pytest.mark.slow
 def test_bad_test_case_options_give_one_line_and_exit_2(options, message):
     proc = run_cli("evaluate", "--testcase", "hpo", *[arg for option in options for arg in ("--option", option)])
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_options_reach_the_test_case_as_a_study_passes_them(tmp_path, capsys):
     """--option NAME=VALUE builds the test case a study's objective.options builds; each test case
     of the call takes the options it knows (steady-state none, hpo episodes and episode_steps)."""
@@ -120,6 +123,7 @@ def test_options_reach_the_test_case_as_a_study_passes_them(tmp_path, capsys):
 
 
 
+@pytest.mark.slow
 def test_trace_is_streamed_to_disk_and_equals_the_in_memory_trace(tmp_path):
     """--trace writes rows in chunks as the run goes (bounded memory on a 10-million-step profile);
     the file is the in-memory trace's CSV."""
@@ -144,6 +148,7 @@ def test_trace_is_streamed_to_disk_and_equals_the_in_memory_trace(tmp_path):
     assert sorted(set(lines_seen)) == [0] + [1 + 500 * k for k in range(1, 6)]
 
 
+@pytest.mark.slow
 def test_progress_bar_only_on_a_terminal(tmp_path):
     import fcntl
     import os
@@ -180,8 +185,8 @@ TINY_AGENT = {"actor_layers": 1, "actor_neurons": 16, "critic_layers": 1, "criti
 
 @pytest.fixture(scope="module")
 def agent_dirs(tmp_path_factory):
-    from hpo import schema
-    from hpo.training import train
+    from hpo.agents import schema
+    from hpo.agents.training import train
 
     root = tmp_path_factory.mktemp("agents")
     dirs = {}
@@ -193,8 +198,8 @@ def agent_dirs(tmp_path_factory):
 
 @pytest.mark.slow
 def test_several_agents_and_the_pi_in_one_table(agent_dirs, tmp_path, capsys):
-    from hpo.evaluation import evaluate_agent
     from envs.registry import get_benchmark
+    from hpo.agents.evaluation import evaluate_agent
 
     sec, ddpg = agent_dirs["grid", "sec-ddpg"], agent_dirs["grid", "ddpg"]
     profile = tmp_path / "profile.csv"

@@ -6,13 +6,18 @@ import pytest
 from stable_baselines3.common.env_checker import check_env
 
 from envs.agent_env import make_agent_env, wrap_for_agent
-from envs.drive.cases import (BLOCK_STEPS, REFERENCE_CHANGE_WINDOWS, draw_references, feasible_reference_density,
-                              stored_references)
-from envs.drive.env import DriveEnv, DriveParams
+from envs.drive.cases import (
+    BLOCK_STEPS,
+    REFERENCE_CHANGE_WINDOWS,
+    draw_references,
+    feasible_reference_density,
+    stored_references,
+)
+from envs.drive.env import PLANTS, DriveEnv, DriveParams
 from envs.drive.pi import DrivePI
 from envs.errors import InputError
 from envs.registry import get_test_case
-from hpo.cli import main
+from hpo.cli.main import main
 
 P = DriveParams()
 SCHEDULE = np.array([[-0.5, 0.25], [-0.1, -0.75]])
@@ -33,8 +38,9 @@ def run_pi(env: DriveEnv, steps: int) -> list[dict]:
     return infos
 
 
-def test_observation_layout_reward_and_reference_timing():
-    env = schedule_env()
+@pytest.mark.parametrize("plant", PLANTS)
+def test_observation_layout_reward_and_reference_timing(plant):
+    env = schedule_env(plant=plant)
     obs, _ = env.reset(seed=0)
     assert obs.dtype == np.float32 and obs.shape == (4,)
     np.testing.assert_array_equal(obs, np.float32([0.0, 0.0, -0.5, 0.25]))   # zero state, first reference
@@ -58,8 +64,9 @@ def test_reward_gamma_scales_the_env_reward_only():
     assert reward == pytest.approx(0.1 * info["reward_task"]) and info["reward_task"] < 0
 
 
-def test_dead_time_and_voltage_scaling():
-    env = schedule_env()
+@pytest.mark.parametrize("plant", PLANTS)
+def test_dead_time_and_voltage_scaling(plant):
+    env = schedule_env(plant=plant)
     env.reset(seed=0)
     _, _, _, _, first = env.step(np.array([0.1, -0.2]))
     _, _, _, _, second = env.step(np.zeros(2))
@@ -68,11 +75,12 @@ def test_dead_time_and_voltage_scaling():
     assert np.linalg.norm(second["u_dq"]) == pytest.approx(np.hypot(0.1, -0.2) * 200.0, rel=1e-9)
 
 
-def test_gem_gets_the_paper_motor():
-    """PI-settled currents satisfy the PMSM steady-state voltage equation with SPEC's parameters."""
+@pytest.mark.parametrize("plant", PLANTS)
+def test_both_plants_are_the_paper_motor(plant):
+    """PI-settled currents satisfy the PMSM steady-state voltage equation with the paper's parameters."""
     i_ref = np.array([-0.3, 0.5])
     infos = run_pi(schedule_env(references=i_ref[None], block_steps=1000, episode_steps=1000,
-                                observation_dtype=np.float64), 1000)
+                                observation_dtype=np.float64, plant=plant), 1000)
     i_d, i_q = infos[-1]["i_dq"]
     np.testing.assert_allclose([i_d, i_q], i_ref * 225.6, atol=1e-6)
     w = 3 * 1000 * 2 * np.pi / 60                                            # electrical speed at 1000 rpm
@@ -80,8 +88,9 @@ def test_gem_gets_the_paper_motor():
     np.testing.assert_allclose(infos[-1]["u_dq"], expected, atol=1e-6)
 
 
-def test_no_termination_beyond_the_current_limit():
-    env = DriveEnv(episode_steps=400)
+@pytest.mark.parametrize("plant", PLANTS)
+def test_no_termination_beyond_the_current_limit(plant):
+    env = DriveEnv(episode_steps=400, plant=plant)
     env.reset(seed=1)
     peak = 0.0
     for k in range(400):
@@ -91,9 +100,10 @@ def test_no_termination_beyond_the_current_limit():
     assert peak > P.i_lim
 
 
-def test_random_references_redrawn_per_episode_and_seeded():
+@pytest.mark.parametrize("plant", PLANTS)
+def test_random_references_redrawn_per_episode_and_seeded(plant):
     def references(seed, episodes):
-        env = DriveEnv(episode_steps=2)
+        env = DriveEnv(episode_steps=2, plant=plant)
         obs = [env.reset(seed=seed)[0][2:]]
         obs += [env.reset()[0][2:] for _ in range(episodes - 1)]
         return np.array(obs)
@@ -126,9 +136,11 @@ def test_sec_and_ddpg_stacks_on_the_drive(xi, sec_config):
     assert ddpg.action_space.shape == (2,) and ddpg.observation_space.shape == (8 + 2 * xi,)
 
 
-def test_sb3_env_checker_passes(sec_config):
-    check_env(DriveEnv(episode_steps=20), warn=False)
-    check_env(wrap_for_agent(DriveEnv(episode_steps=20), past_measurements=5, sec=sec_config()), warn=False)
+@pytest.mark.parametrize("plant", PLANTS)
+def test_sb3_env_checker_passes(sec_config, plant):
+    check_env(DriveEnv(episode_steps=20, plant=plant), warn=False)
+    check_env(wrap_for_agent(DriveEnv(episode_steps=20, plant=plant), past_measurements=5, sec=sec_config()),
+              warn=False)
 
 
 def test_stored_reference_set_is_the_papers_feasible_design():
@@ -219,6 +231,7 @@ def test_control_metrics_match_the_trace(pi_reference_changes):
     assert not result.measurement_noise and result.mean_reward_noise_free == result.mean_reward
 
 
+@pytest.mark.slow
 def test_cli_drive_json(capsys):
     assert main(["evaluate", "--env", "drive", "--controller", "pi", "--testcase", "steady-state", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)[0]
@@ -227,6 +240,11 @@ def test_cli_drive_json(capsys):
     assert main(["evaluate", "--benchmark", "drive", "--testcase", "steady-state"]) == 0
     header = capsys.readouterr().out.splitlines()[0]
     assert "mean_reward" in header and "noise_free" not in header and "nan" not in header
+    # the reference simulator on request; the two plants agree to 2e-9 here (tests/test_drive_plant.py)
+    assert main(["evaluate", "--env", "drive", "--testcase", "steady-state", "--option", "plant=gem", "--json"]) == 0
+    on_gem = json.loads(capsys.readouterr().out)[0]
+    assert on_gem["mean_reward"] == pytest.approx(result["mean_reward"], abs=2e-9)
+    assert on_gem["mean_reward"] != result["mean_reward"]
 
 
 @pytest.mark.parametrize("make, message", [
@@ -234,7 +252,10 @@ def test_cli_drive_json(capsys):
     (lambda: DriveEnv(random_references=False, references=[-0.2, 0.5]), "shape (n, 2)"),
     (lambda: DriveEnv(random_references=False), "either random_references=True or a reference schedule"),
     (lambda: DriveEnv(references=[[-0.2, 0.5]]), "not both"),
-    (lambda: DriveEnv(solver="rk4"), "solver must be one of"),
+    (lambda: DriveEnv(solver="rk4", plant="gem"), "solver must be one of"),
+    (lambda: DriveEnv(solver="euler"), "pass it with plant=.gem."),
+    (lambda: DriveEnv(plant="fmu"), "plant = 'fmu' must be one of vector, gem"),
+    (lambda: get_test_case("drive", "steady-state", plant="fmu"), "plant = .fmu. must be one of vector, gem"),
     (lambda: DriveEnv(episode_steps=0), "episode_steps"),
     (lambda: get_test_case("drive", "load-steps"), "unknown drive test case 'load-steps'"),
     (lambda: draw_references(0), "number of references"),

@@ -2,7 +2,7 @@
 seeds of a trial or the cells of a sweep trained as one batch; divergence, kill -9 and resume;
 what the engine cannot do refused in one line. Tiny networks, a few hundred steps, grid only.
 
-Tolerance (FLOAT32 of tests/test_batched.py, atol 1e-6, rtol 1e-5): the engine trains the agent
+Tolerance (FLOAT32 of tests/helpers.py, atol 1e-6, rtol 1e-5): the engine trains the agent
 stable-baselines3 trains, op for op in float32; its whole-training test with K = 1 matches SB3's
 parameters within FLOAT32 (the actor's single-row rollout product may round differently in the
 last float32 bit). A metric is a smooth function of those parameters over a short closed-loop
@@ -17,27 +17,36 @@ import pytest
 import yaml
 from optuna.trial import TrialState
 
-from hpo import batched, storage, studies, sweeps, workers
-from hpo.studies.engine import store_definition
-from hpo.cli import main
-from hpo.runs import RunDirectory, read_run_record
-from hpo.training import DEVICE_ENV, TrainingDiverged
-from test_batched import FLOAT32
-from test_sweeps import TINY, cli, kill_9_and_list_finished, run_file, trials_per_cell, url_of
+from hpo.agents.batched import training as batched_training
+from hpo.agents.callbacks import TrainingDiverged
+from hpo.agents.rundir import RunDirectory, read_run_record
+from hpo.cli.main import main
+from hpo.cli.options import DEVICE_ENV
+from hpo.execution import pool, storage, workers
+from hpo.studies import definition as study_definition
+from hpo.studies import store as study_store
+from hpo.studies.store import store_definition
+from hpo.sweeps import engine as sweep_engine
+from hpo.sweeps import results as sweep_results
+
+from helpers import FLOAT32, kill_9_and_list_finished, trials_per_cell, url_of
+from helpers import TINY_SWEEP_CONFIG as TINY
+from helpers import sweep_command as cli
+from helpers import sweep_run_file as run_file
 
 pytestmark = pytest.mark.slow
 METHODS = ["sec-ddpg", "ddpg"]
 
 
-def sweep(tmp_path: Path, name: str, engine: str, **extra) -> sweeps.SweepStatus:
-    return sweeps.run(config=str(run_file(tmp_path)), methods=METHODS, seeds="0-2", workers=1, name=name,
+def sweep(tmp_path: Path, name: str, engine: str, **extra) -> sweep_results.SweepStatus:
+    return sweep_engine.run(source=str(run_file(tmp_path)), methods=METHODS, seeds="0-2", workers=1, name=name,
                       test_cases=["steady-state"], storage_url=url_of(tmp_path), root=tmp_path / name,
                       progress=False, engine=engine, **extra)
 
 
 def metrics(tmp_path: Path, name: str) -> dict[tuple[str, int], np.ndarray]:
     """(method, seed) -> every steady-state metric of the done cells."""
-    cells = sweeps.results(name, storage_url=url_of(tmp_path)).cells
+    cells = sweep_results.results(name, storage_url=url_of(tmp_path)).cells
     cells = cells[cells["state"] == "done"]
     columns = sorted(c for c in cells.columns if c.startswith("steady-state:"))
     return {(row["method"], row["seed"]): row[columns].to_numpy(float) for _, row in cells.iterrows()}
@@ -66,7 +75,7 @@ def test_a_batched_sweep_equals_the_sb3_sweep(two_sweeps):
     assert len(reference) == 6
     assert_same_metrics(together, reference)
     # the seeds of a method were one batch: one run directory per cell, each a batched run
-    for trials in trials_per_cell(tmp_path, "bat").values():
+    for trials in trials_per_cell(url_of(tmp_path), "bat").values():
         assert [t.state for t in trials] == [TrialState.COMPLETE]
         trial = trials[0]
         assert len(trial.user_attrs["batch"]) == 3
@@ -74,16 +83,16 @@ def test_a_batched_sweep_equals_the_sb3_sweep(two_sweeps):
         run = RunDirectory(trial.user_attrs["run_dir"])
         assert run.status()["engine"] == "batched" and run.status()["batch_seeds"] == [0, 1, 2]
         assert {"cell.json", "COMPLETE", "model.zip"} <= {p.name for p in run.path.iterdir()}
-    status = sweeps.status("bat", storage_url=url_of(tmp_path))
+    status = sweep_results.status("bat", storage_url=url_of(tmp_path))
     assert {m: c["done"] for m, c in status.counts.items()} == {"sec-ddpg": 3, "ddpg": 3}
     # the sweep keeps its engine; its agents are normal run directories
-    _, definition = studies.open_study(url_of(tmp_path), "bat", read_only=True)
+    _, definition = study_store.open_study(url_of(tmp_path), "bat", read_only=True)
     assert (definition.problem.engine, definition.problem.batch_size) == ("batched", 8)
     assert main(["evaluate", "--agent", status.runs[0]["run_dir"], "--testcase", "steady-state"]) == 0
 
 
 def test_diverged_seeds_fail_alone_and_the_rest_of_the_batch_is_trained_again(two_sweeps, tmp_path, monkeypatch):
-    real = batched.train_batched_into
+    real = batched_training.train_batched_into
     batches = []
 
     def seed_1_diverges(spec, seeds, run_dirs, **options):
@@ -92,15 +101,15 @@ def test_diverged_seeds_fail_alone_and_the_rest_of_the_batch_is_trained_again(tw
             raise TrainingDiverged("seeds [1]: non-finite loss (after 120 steps)", seeds=[1])
         return real(spec, seeds, run_dirs, **options)
 
-    monkeypatch.setattr(batched, "train_batched_into", seed_1_diverges)
+    monkeypatch.setattr(batched_training, "train_batched_into", seed_1_diverges)
     # the cells run in this process, where the stand-in applies
     sweep(tmp_path, "d", "batched", create_only=True)
-    study, definition = studies.open_study(url_of(tmp_path), "d")
-    workers.run_trials(workers.Worker(0, 0), study, definition.problem.objective(definition),
+    study, definition = study_store.open_study(url_of(tmp_path), "d")
+    workers.run_trials(pool.Worker(0), study, definition.problem.objective(definition),
                        budget=definition.trials, policy=definition.lease, trial_seed=definition.trial_seed,
-                       queued_only=True, signals=workers.StopSignals())
+                       queued_only=True, signals=pool.StopSignals())
     assert batches == [[0, 1, 2], [0, 2]] * 2        # per method: the batch, then without seed 1
-    status = sweeps.status("d", storage_url=url_of(tmp_path))
+    status = sweep_results.status("d", storage_url=url_of(tmp_path))
     failed = [r for r in status.runs if r["state"] == "failed"]
     assert sorted((r["method"], r["seed"]) for r in failed) == [("ddpg", 1), ("sec-ddpg", 1)]
     assert all(r["error"] == "TrainingDiverged: seeds [1]: non-finite loss (after 120 steps)" for r in failed)
@@ -114,7 +123,7 @@ def test_two_resumes_at_once_claim_disjoint_batches(two_sweeps, tmp_path):
     for process in resumes:
         _, err = process.communicate(timeout=300)
         assert process.returncode == 0, err
-    cells = trials_per_cell(tmp_path, "c")
+    cells = trials_per_cell(url_of(tmp_path), "c")
     assert len(cells) == 6
     assert all([t.state for t in trials] == [TrialState.COMPLETE] for trials in cells.values())
     # whichever worker claimed what, the batches partition the cells
@@ -132,15 +141,15 @@ def test_kill_9_mid_batch_then_resume_completes_each_cell_once(two_sweeps, tmp_p
     # a batch done, the next one running: kill it there
     while time.monotonic() < deadline and not (done >= 2 and running):
         time.sleep(0.1)
-        if (tmp_path / "sweeps.db").exists() and storage.study_exists(url_of(tmp_path), "k"):
-            latest = [trials[-1] for trials in trials_per_cell(tmp_path, "k").values()]
+        if (tmp_path / "studies.db").exists() and storage.study_exists(url_of(tmp_path), "k"):
+            latest = [trials[-1] for trials in trials_per_cell(url_of(tmp_path), "k").values()]
             done = sum(t.state == TrialState.COMPLETE for t in latest)
             running = sum(t.state == TrialState.RUNNING and "batch" in t.user_attrs for t in latest)
-    before = kill_9_and_list_finished(launcher, tmp_path, "k")
+    before = kill_9_and_list_finished(launcher, url_of(tmp_path), "k")
     assert 2 <= len(before) < 6, "the kill came too late to test anything"
 
-    sweeps.resume("k", storage_url=url_of(tmp_path), progress=False)
-    cells = trials_per_cell(tmp_path, "k")
+    sweep_engine.resume("k", storage_url=url_of(tmp_path), progress=False)
+    cells = trials_per_cell(url_of(tmp_path), "k")
     assert len(cells) == 6
     for key, trials in cells.items():
         assert [t.state for t in trials].count(TrialState.COMPLETE) == 1 and trials[-1].state == TrialState.COMPLETE
@@ -167,14 +176,14 @@ def agent_study(tmp_path: Path, engine: str, **extra) -> Path:
 
 def one_trial(tmp_path: Path, path: Path, name: str):
     """Create study `name` of `path` with one enqueued trial and run it in this process."""
-    definition = studies.load_definition(path)
+    definition = study_definition.load_definition(path)
     opened = storage.open_storage(url_of(tmp_path), create=True, **definition.lease.storage_options())
     study = storage.create_study(opened, name, definition.directions)
     store_definition(study, definition, str(path), {})
     study.enqueue_trial({"learning_rate": 1e-3, "gamma": 0.9})
-    study, definition = studies.open_study(url_of(tmp_path), name)
-    workers.run_trials(workers.Worker(0, 0), study, definition.problem.objective(definition), budget=1,
-                       policy=definition.lease, trial_seed=definition.trial_seed, signals=workers.StopSignals())
+    study, definition = study_store.open_study(url_of(tmp_path), name)
+    workers.run_trials(pool.Worker(0), study, definition.problem.objective(definition), budget=1,
+                       policy=definition.lease, trial_seed=definition.trial_seed, signals=pool.StopSignals())
     return study.get_trials()[0]
 
 
@@ -198,9 +207,9 @@ def test_a_batched_study_trial_stores_the_sb3_engines_per_seed_values(tmp_path):
 
 def test_a_diverged_seed_ends_a_batched_trial_as_it_ends_an_sb3_trial(tmp_path, monkeypatch):
     """The trial is pruned with the reason at the first diverged seed; the seeds before it are scored."""
-    definition = studies.load_definition(agent_study(tmp_path, "batched"))
+    definition = study_definition.load_definition(agent_study(tmp_path, "batched"))
     seeds = definition.seeds_of(definition.trial_seed(0))
-    real, batches = batched.fit_batched, []
+    real, batches = batched_training.fit_batched, []
 
     def middle_seed_diverges(spec, left, **options):
         batches.append(list(left))
@@ -208,7 +217,7 @@ def test_a_diverged_seed_ends_a_batched_trial_as_it_ends_an_sb3_trial(tmp_path, 
             raise TrainingDiverged(f"seeds [{seeds[1]}]: non-finite reward (after 200 steps)", seeds=[seeds[1]])
         return real(spec, left, **options)
 
-    monkeypatch.setattr(batched, "fit_batched", middle_seed_diverges)
+    monkeypatch.setattr(batched_training, "fit_batched", middle_seed_diverges)
     trial = one_trial(tmp_path, agent_study(tmp_path, "batched"), "d")
     assert batches == [seeds, [seeds[0], seeds[2]]]
     assert trial.state == TrialState.PRUNED
@@ -243,7 +252,7 @@ def test_sweep_workers_train_on_the_device_given(tmp_path, monkeypatch, engine):
             "--testcases", "steady-state", "--storage", url_of(tmp_path), "--root", str(tmp_path / "d"),
             "--workers", "1", "--no-progress", "--engine", engine, "--device", "cpu:0"]
     assert main(argv) == 0
-    [trials] = trials_per_cell(tmp_path, "d").values()
+    [trials] = trials_per_cell(url_of(tmp_path), "d").values()
     assert [t.state for t in trials] == [TrialState.COMPLETE]
     assert read_run_record(trials[0].user_attrs["run_dir"]).device == "cpu:0"
 
@@ -287,7 +296,7 @@ def test_a_study_the_engine_cannot_run_is_refused_in_one_line(tmp_path, capsys, 
     assert main(["study", "launch", str(path), "--storage", url_of(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and message in err, err
-    assert not (tmp_path / "sweeps.db").exists()
+    assert not (tmp_path / "studies.db").exists()
 
 
 @pytest.mark.parametrize("args, message", [

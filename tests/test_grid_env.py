@@ -14,7 +14,7 @@ from envs.grid.load import ConstantLoad
 from envs.grid.pi import GridCascadePI
 from envs.grid.plant import GridParams
 from envs.registry import get_test_case
-from envs.wrappers import SecWrapper, TrackingFeatures, penalty_scale
+from envs.wrappers import SecWrapper, penalty_scale
 
 P = GridParams()
 
@@ -73,6 +73,7 @@ def test_observation_uses_angle_of_steps_done_and_rewards_match_formula():
     np.testing.assert_allclose(obs[6:9], np.array([P.v_nom, 0, 0]) / P.v_lim, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_noise_is_seeded_with_the_specified_standard_deviation():
     def run(seed):
         env = GridEnv(load=ConstantLoad(50.0), random_initial_state=False, episode_steps=4000)
@@ -216,15 +217,18 @@ def test_agent_envs_pass_sb3_env_checker(sec, sec_config):
     check_env(env, warn=False)
 
 
+@pytest.mark.slow
 def test_pi_lands_on_the_papers_steady_state_number():
     result = get_test_case("grid", "steady-state").run(GridCascadePI())
     assert result.mean_reward == pytest.approx(-0.0276, abs=0.0005)
-    # noise alone costs about -0.0264 (SPEC section 5); the PI's true control error is smaller
+    # noise alone costs about -0.0264 (docs/evaluation.md); the PI's true control error is smaller
     assert result.mean_reward < result.mean_reward_noise_free < -0.005
 
 
+@pytest.mark.slow
 def test_pi_frame_convention_matters():
-    """One step of angle offset must hurt (SPEC section 6): the test case is sensitive to the frame."""
+    """One step of angle offset must hurt (docs/benchmarks.md, grid baseline): the test case is sensitive to
+    the frame."""
     delta = 2 * math.pi * 60 * 1e-4
     rotation = np.array([[math.cos(delta), math.sin(delta), 0], [-math.sin(delta), math.cos(delta), 0], [0, 0, 1]])
 

@@ -15,7 +15,7 @@ P = GridParams()
 
 
 def ode(t, x, m, r):
-    """SPEC section 2 per phase, three phases, x = [i_abc, v_abc]."""
+    """docs/benchmarks.md, grid per phase, three phases, x = [i_abc, v_abc]."""
     i, v = x[:3], x[3:]
     v_n = r * (v + P.r_capacitor_ohm * i) / (r + P.r_capacitor_ohm)
     di = (m * P.v_dc / 2 - P.r_filter_ohm * i - v_n) / P.inductance_h
@@ -23,6 +23,7 @@ def ode(t, x, m, r):
     return np.concatenate([di, dv])
 
 
+@pytest.mark.slow
 def test_plant_matches_tight_ode_solution_over_10000_steps():
     rng = np.random.default_rng(7)
     steps = 10_000

@@ -1,12 +1,11 @@
 """Load process, profiles and the package data copies."""
-import filecmp
-import os
+import hashlib
 
 import numpy as np
 import pytest
 
-from envs.errors import InputError
 from envs.data import package_data
+from envs.errors import InputError
 from envs.grid.load import LoadProcess, LoadProcessParams, ProfileLoad, read_load_profile
 
 
@@ -58,6 +57,15 @@ def test_malformed_profile_is_rejected(tmp_path, content, message):
         read_load_profile(path)
 
 
-def test_package_data_are_unchanged_copies(shared_data_dir):
-    for name in os.listdir(shared_data_dir):
-        assert filecmp.cmp(package_data(name), os.path.join(shared_data_dir, name), shallow=False), name
+# SHA-256 of the data files the project was given (the shared data folder, 2026-12-18): the
+# package's copies must stay byte for byte those files, with or without the folder beside the checkout
+GIVEN_DATA_SHA256 = {
+    "drive_test_references.csv": "6eb119e3acdef2aa9731fa40dbb1a161d270b0be68be6ffe6485cd188139705c",
+    "grid_load_steps_1s.csv": "ac60f0f10b496b7613d5bba5829ff85a5383f04787d7f82d02f4978dc37c1cf0",
+    "grid_steady_state_loads.csv": "c3f76dca70d54c60545ffad4cf71df36cdc77df540caa89d6779cbcd87cdfa35",
+}
+
+
+def test_package_data_are_unchanged_copies():
+    for name, digest in GIVEN_DATA_SHA256.items():
+        assert hashlib.sha256(package_data(name).read_bytes()).hexdigest() == digest, name

@@ -6,7 +6,6 @@ import os
 import signal
 import subprocess
 import sys
-from pathlib import Path
 
 import optuna
 import pytest
@@ -14,26 +13,16 @@ from optuna.distributions import FloatDistribution, IntDistribution
 from optuna.trial import TrialState
 
 from envs.errors import InputError
-from hpo import lease, storage, studies
-from hpo.cli import main
-from test_studies import freeze_a_running_trial, pi_study
+from hpo.cli.main import main
+from hpo.execution import lease, storage
+from hpo.studies import engine as study_engine
+from hpo.studies import results as study_results
 
-REPO = Path(__file__).resolve().parents[1]
-TRIAL_FIELDS = ("number", "state", "values", "params", "distributions", "intermediate_values", "user_attrs",
-                "system_attrs", "datetime_start", "datetime_complete")
+from helpers import REPO, assert_same_trials, freeze_a_running_trial, pi_study, running_trials
 
 
 def trials_of(url: str, name: str) -> list[optuna.trial.FrozenTrial]:
     return storage.load_study(storage.open_storage(url), name).get_trials()
-
-
-def running_trials(url: str, name: str) -> list[optuna.trial.FrozenTrial]:
-    """The RUNNING trials of a study that another process is creating and running (none yet: [])."""
-    try:
-        study = storage.load_study(storage.open_storage(url), name)
-    except InputError:
-        return []
-    return study.get_trials(states=(TrialState.RUNNING,))
 
 
 @pytest.fixture(params=[pytest.param("postgres", marks=pytest.mark.postgres), "journal"])
@@ -43,9 +32,11 @@ def study_url(request, tmp_path):
     return f"journal:///{tmp_path / 'studies.log'}"
 
 
+@pytest.mark.slow
 def test_two_workers_share_one_storage(tmp_path, study_url):
-    path = pi_study(tmp_path / "pi.yaml", trials=6)
-    result = studies.launch(path, name="pi", storage_url=study_url)
+    # trials long enough that the later of the two workers starts before the first has run them all
+    path = pi_study(tmp_path / "pi.yaml", trials=6, episodes=2, episode_steps=4000)
+    result = study_engine.launch(path, name="pi", storage_url=study_url)
     everything = trials_of(study_url, "pi")
     assert not [t for t in everything if t.state in (TrialState.RUNNING, TrialState.WAITING)]
     trials = [t for t in everything if t.state == TrialState.COMPLETE]
@@ -54,9 +45,10 @@ def test_two_workers_share_one_storage(tmp_path, study_url):
     assert {t.user_attrs["worker"] for t in trials} == {0, 1}
     assert [t.user_attrs["seed"] for t in trials] == [t.number for t in trials]
     assert result.finished == len(trials) and result.best_value == max(t.value for t in trials)
-    assert studies.status("pi", storage_url=study_url).finished == len(trials)
+    assert study_results.status("pi", storage_url=study_url).finished == len(trials)
 
 
+@pytest.mark.slow
 def test_kill_9_a_worker_then_resume(tmp_path, study_url):
     path = pi_study(tmp_path / "pi.yaml", trials=6, episodes=10, episode_steps=1000)
     launcher = subprocess.Popen([sys.executable, "-m", "hpo.cli", "study", "launch", str(path), "--name", "pi",
@@ -67,7 +59,7 @@ def test_kill_9_a_worker_then_resume(tmp_path, study_url):
     os.kill(victim.user_attrs["pid"], signal.SIGKILL)
     launcher.communicate(timeout=120)
 
-    studies.resume("pi", storage_url=study_url)
+    study_engine.resume("pi", storage_url=study_url)
     trials = trials_of(study_url, "pi")
     assert not [t for t in trials if t.state in (TrialState.RUNNING, TrialState.WAITING)]
     assert trials[victim.number].state == TrialState.FAIL
@@ -103,13 +95,6 @@ def make_varied_study(url: str, name: str) -> optuna.Study:
     frozen = study.tell(failed, state=TrialState.FAIL)
     lease.requeue(study, frozen, policy=lease.LeasePolicy(), reason="worker 1 (pid 4242 on node7) is gone")
     return study
-
-
-def assert_same_trials(copy: list, original: list) -> None:
-    assert len(copy) == len(original)
-    for a, b in zip(copy, original):
-        for field in TRIAL_FIELDS:
-            assert getattr(a, field) == getattr(b, field), (b.number, field)
 
 
 @pytest.mark.postgres

@@ -13,7 +13,7 @@ from envs import registry, testcases
 from envs.benchmark import Benchmark, Signal
 from envs.errors import InputError
 from envs.plant import check_action, clip_unit
-from hpo.cli import main
+from hpo.cli.main import main
 
 REFERENCE = 0.5
 
@@ -94,8 +94,9 @@ def test_unknown_benchmark_and_bad_test_case_options_are_input_errors(capsys):
 
 
 def test_listing_benchmarks_and_their_test_cases_imports_no_simulator():
-    code = ("import sys; from hpo.cli import build_parser; build_parser(); "
-            "print(sorted(m for m in ('gym_electric_motor', 'torch', 'envs.drive.env', 'envs.grid.env') if m in sys.modules))")
+    code = ("import sys; from hpo.cli.main import build_parser; build_parser(); "
+            "print(sorted(m for m in ('gym_electric_motor', 'torch', 'envs.drive.env', 'envs.grid.env') "
+            "if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
 

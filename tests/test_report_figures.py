@@ -143,7 +143,8 @@ def test_box_plot_of_a_test_case_without_any_value_is_missing_with_the_reason():
 
 def test_steady_state_box_plot_has_one_box_of_block_points_per_controller():
     rng = np.random.default_rng(4)
-    blocks = {"best SEC-DDPG (seed 3)": rng.normal(-0.027, 0.001, 20), "best DDPG (seed 1)": rng.normal(-0.05, 0.004, 20),
+    blocks = {"best SEC-DDPG (seed 3)": rng.normal(-0.027, 0.001, 20), "best DDPG (seed 1)": rng.normal(-0.05, 0.004,
+                                                                                                        20),
               "PI": rng.normal(-0.0276, 0.0005, 20)}
     made = boxplots.steady_state_boxplot(blocks)
     axes = made.figure.axes[0]
@@ -179,7 +180,8 @@ def test_time_series_show_every_signal_and_its_dotted_reference_per_controller_a
         assert axes[row][0].get_ylabel() == f"{label}\n[V]"
         for column, (start, stop) in enumerate(windows.values()):
             lines = {line.get_label(): line for line in axes[row][column].get_lines()}
-            assert set(lines) == {"v_d", "v_q", "v_0", "v_ref_d (reference)", "v_ref_q (reference)", "v_ref_0 (reference)"}
+            assert set(lines) == {"v_d", "v_q", "v_0", "v_ref_d (reference)", "v_ref_q (reference)",
+                                  "v_ref_0 (reference)"}
             expected = frame[(frame.episode == 0) & (frame.step > start) & (frame.step <= stop)]
             np.testing.assert_array_equal(lines["v_d"].get_xdata(), np.arange(start + 1, stop + 1))
             np.testing.assert_array_equal(lines["v_d"].get_ydata(), expected["v_d"])
@@ -213,11 +215,13 @@ def make_study(trials: int, report: bool = True) -> optuna.Study:
     return study
 
 
+@pytest.mark.slow
 def test_study_figures_are_made_from_a_study_with_complete_trials_and_leave_the_style_alone(tmp_path):
     style = dict(matplotlib.rcParams)
     made = study_figures.study_figures(make_study(8))
     assert dict(matplotlib.rcParams) == style
-    assert list(made) == ["optimisation history", "parameter importances", "parallel coordinates", "intermediate values"]
+    assert list(made) == ["optimisation history", "parameter importances", "parallel coordinates",
+                          "intermediate values"]
     for name, item in made.items():
         assert not isinstance(item, Missing), name
         assert "Study tiny (complete 8)" in item.caption
@@ -237,8 +241,10 @@ def test_study_figures_say_why_not_when_the_study_is_too_small():
 
 
 def test_tuning_vs_test_scatter_has_every_seed_and_each_configurations_mean():
-    scores = pd.DataFrame({"trial": np.repeat([3, 7, 9, 12], 3), "tuning_score": np.repeat([-0.03, -0.04, -0.05, -0.02], 3),
-                           "test_score": [-0.031, -0.04, -0.05, -0.041, -0.045, np.nan, -0.06, -0.052, -0.07, -0.02, -0.03, -0.025]})
+    scores = pd.DataFrame({"trial": np.repeat([3, 7, 9, 12], 3), "tuning_score": np.repeat([-0.03, -0.04, -0.05,
+                                                                                            -0.02], 3),
+                           "test_score": [-0.031, -0.04, -0.05, -0.041, -0.045, np.nan, -0.06, -0.052, -0.07, -0.02,
+                                          -0.03, -0.025]})
     made = study_figures.tuning_vs_test_figure(scores)
     axes = made.figure.axes[0]
     seeds, means = [c.get_offsets() for c in axes.collections]
@@ -255,8 +261,8 @@ def test_tuning_vs_test_scatter_has_every_seed_and_each_configurations_mean():
 
 def test_time_series_of_a_signal_without_reference_such_as_an_integrator_state():
     frame = trace(0.0).assign(integrator_d=np.linspace(0, 1, 600), integrator_q=0.2)
-    made = timeseries.timeseries_figure({"worst SEC seed": frame}, [("integrator_d", None, "1"), ("integrator_q", None, "1")],
-                                        {"steady state": (0, 300)})
+    signals = [("integrator_d", None, "1"), ("integrator_q", None, "1")]
+    made = timeseries.timeseries_figure({"worst SEC seed": frame}, signals, {"steady state": (0, 300)})
     axes = made.figure.axes[0]
     assert [line.get_label() for line in axes.get_lines()] == ["integrator_d", "integrator_q"]
     assert [t.get_text() for t in made.figure.legends[0].get_texts()] == ["integrator_d", "integrator_q"]

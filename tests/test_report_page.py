@@ -47,7 +47,8 @@ def report_sections(out_dir):
         page.Section("Grid", [page.figure_entry("learning curves", small_figure("curves"), out_dir, "grid_curves"),
                               page.figure_entry("box plot", small_figure("box"), out_dir, "figures/grid box"),
                               page.table_entry("results", table, out_dir, "grid_results")]),
-        page.Section("Drive", [page.figure_entry("learning curves", Missing("sweep drive has no finished run"), out_dir, "x"),
+        page.Section("Drive", [page.figure_entry("learning curves", Missing("sweep drive has no finished run"),
+                                                 out_dir, "x"),
                                page.TextEntry("card", card.reproducibility_card({"git_revision": "abc123"}))]),
     ]
 
@@ -84,10 +85,12 @@ def test_index_refuses_a_figure_outside_the_folder_or_missing_before_writing(tmp
 
 
 def test_card_lists_budget_with_pruned_trials_seeds_incumbents_and_versions():
-    trials = pd.DataFrame({"state": ["COMPLETE", "PRUNED", "PRUNED", "FAIL"], "env_steps": [50_000, 10_000, 20_000, 500],
+    trials = pd.DataFrame({"state": ["COMPLETE", "PRUNED", "PRUNED", "FAIL"], "env_steps": [50_000, 10_000, 20_000,
+                                                                                            500],
                            "cpu_s": [3600.0, 700.0, 1500.0, 20.0]})
     budget = card.study_budget(trials)
-    assert budget == {"env_steps": 80_500, "cpu_hours": pytest.approx(5820.0 / 3600), "trials": {"COMPLETE": 1, "FAIL": 1, "PRUNED": 2}}
+    assert budget == {"env_steps": 80_500, "cpu_hours": pytest.approx(5820.0 / 3600),
+                      "trials": {"COMPLETE": 1, "FAIL": 1, "PRUNED": 2}}
     text = card.reproducibility_card({
         "search_space": {"learning_rate": "log-uniform [1e-5, 1e-2]"},
         "budget": {"study grid_sec": budget, "sweep": {"env_steps": 100_000, "cpu_hours": 2.0, "trials": {}}},

@@ -18,8 +18,13 @@ from scipy import stats
 
 from envs.errors import InputError
 from envs.testcases import BlockMetric
-from hpo import cli, paper, sweeps
-from test_report_browser import chromium, open_in_chromium  # noqa: F401  (the session fixture)
+from hpo.agents import schema
+from hpo.cli import main as cli
+from hpo.pipelines import paper, scales
+from hpo.sweeps import engine as sweep_engine
+from hpo.sweeps import results as sweep_results
+
+from helpers import open_in_chromium
 
 METHODS = ["sec-ddpg", "ddpg"]
 CASES = ["steady-state", "load-steps"]
@@ -38,19 +43,20 @@ def stored(tmp_path_factory):
     run_file = work / "tiny.yaml"
     run_file.write_text(yaml.safe_dump(TINY))
     url = f"sqlite:///{work / 'sweeps.db'}"
-    common = dict(config=str(run_file), methods=METHODS, workers=1, name="tiny", test_cases=CASES,
+    common = dict(source=str(run_file), methods=METHODS, workers=1, name="tiny", test_cases=CASES,
                   storage_url=url, root=work / "runs", progress=False)
-    sweeps.run(seeds="0-1", **common)
-    problem = sweeps.results("tiny", storage_url=url).definition.problem
+    sweep_engine.run(seeds="0-1", **common)
+    problem = sweep_results.results("tiny", storage_url=url).definition.problem
     for method in METHODS:
-        broken = problem.run_dir("grid", problem.cell("grid", "tiny", method, 2))
+        broken = problem.run_dir(problem.cell({"config": "tiny", "method": method, "seed": 2}))
         broken.mkdir(parents=True)
         (broken / "COMPLETE").write_text("")
         (broken / "cell.json").write_text("{not json")
-    sweeps.run(seeds="2", **common)
+    sweep_engine.run(seeds="2", **common)
     out = work / "report"
     assert cli.main(["report", "--sweep", "tiny", "--out", str(out), "--storage", url]) == 0
-    return SimpleNamespace(url=url, out=out, index=out / "index.html", results=sweeps.results("tiny", storage_url=url))
+    return SimpleNamespace(url=url, out=out, index=out / "index.html", results=sweep_results.results("tiny",
+                                                                                                     storage_url=url))
 
 
 class Page(HTMLParser):
@@ -88,6 +94,7 @@ def done_values(cells: pd.DataFrame, method: str, column: str) -> pd.Series:
     return rows.set_index("seed")[column].astype(float).sort_index()
 
 
+@pytest.mark.slow
 def test_every_figure_and_table_is_written_and_shown_with_a_caption(stored):
     parsed = read_page(stored.index)
     assert sorted(parsed.images) == sorted(f"{stem}.png" for stem in FIGURES)
@@ -192,21 +199,22 @@ def test_report_of_a_missing_sweep_is_one_line_and_writes_nothing(stored, tmp_pa
     assert "failure factor" in capsys.readouterr().err and not out.exists()
 
 
-def test_every_paper_scale_is_valid_and_small_has_eight_seeds_per_method():
-    for name in ("demo", "small", "paper"):
-        scale = paper.read_scale(name)
+def test_every_shipped_paper_scale_is_valid_and_small_has_eight_seeds_per_method():
+    assert {"demo", "small", "paper"} <= set(scales.scale_names())
+    for name in scales.scale_names():
+        scale = scales.read_scale(name)
         assert set(scale.benchmarks) == {"grid", "drive"}
         paper.check(scale, ["grid", "drive"], "sqlite:///unused.db")
-    small = paper.read_scale("small").benchmarks["grid"]
-    assert len(sweeps.parse_seeds(small.seeds)) >= 8 and small.methods == ("sec-ddpg", "ddpg")
+    small = scales.read_scale("small").benchmarks["grid"]
+    assert len(schema.parse_seeds(small.seeds)) >= 8 and small.methods == ("sec-ddpg", "ddpg")
 
 
 def test_a_bad_scale_file_is_one_line_naming_the_field(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(paper, "SCALES", tmp_path)
+    monkeypatch.setattr(scales, "SCALES", tmp_path)
     (tmp_path / "demo.yaml").write_text("workers: 2\nbenchmarks:\n  grid:\n    config: paper\n    seeds: 5-3\n"
                                         "    steps: 100\n    colour: red\n")
     with pytest.raises(InputError, match=r"demo.yaml: unknown field benchmarks.grid.colour"):
-        paper.read_scale("demo")
+        scales.read_scale("demo")
     (tmp_path / "demo.yaml").write_text("benchmarks:\n  grid:\n    config: paper\n    seeds: 5-3\n    steps: 100\n")
     out = tmp_path / "out"
     assert cli.main(["paper", "--scale", "demo", "--out", str(out)]) == 2
@@ -231,7 +239,7 @@ def test_paper_passes_its_engine_to_the_sweeps_and_refuses_what_the_engine_canno
     def sweep_run(**kwargs):
         seen.update(kwargs)
         raise InputError("stop after the call")
-    monkeypatch.setattr(sweeps, "run", sweep_run)
+    monkeypatch.setattr(sweep_engine, "run", sweep_run)
     assert cli.main(["paper", "--scale", "demo", "--engine", "batched", "--batch-size", "4", "--out", str(out)]) == 2
     assert (seen["engine"], seen["batch_size"]) == ("batched", 4)
     assert cli.main(["paper", "--scale", "demo", "--batch-size", "0", "--out", str(tmp_path / "o2")]) == 2

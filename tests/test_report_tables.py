@@ -22,9 +22,12 @@ def sweep_results() -> pd.DataFrame:
                              "mean_reward": centre - abs(rng.normal(0, 0.01)),
                              "mean_reward_noise_free": centre / 3 - abs(rng.normal(0, 0.003))})
     results = pd.DataFrame(rows)
-    results.loc[(results.method == "sec-ddpg") & (results.seed == 6), ["mean_reward", "mean_reward_noise_free"]] = np.nan
-    results.loc[(results.method == "ddpg") & (results.seed == 2) & (results.test_case == "steady-state"), "mean_reward"] = np.nan
-    results.loc[(results.method == "sec-ddpg") & (results.seed == 1) & (results.test_case == "validation"), "mean_reward"] = -0.5
+    results.loc[(results.method == "sec-ddpg") & (results.seed == 6), ["mean_reward",
+                                                                       "mean_reward_noise_free"]] = np.nan
+    results.loc[(results.method == "ddpg") & (results.seed == 2) & (results.test_case == "steady-state"),
+                "mean_reward"] = np.nan
+    results.loc[(results.method == "sec-ddpg") & (results.seed == 1) & (results.test_case == "validation"),
+                "mean_reward"] = -0.5
     return results.sample(frac=1.0, random_state=0).reset_index(drop=True)
 
 
@@ -49,7 +52,8 @@ def test_seed_statistics_has_every_row_and_column_and_the_direct_numbers():
             assert row["median"] == pytest.approx(np.median(x))
             assert (row["IQR q25"], row["IQR q75"]) == pytest.approx(tuple(np.percentile(x, [25, 75])))
             assert row["IQM"] == pytest.approx(scipy_stats.trim_mean(x, 0.25))
-            ci = scipy_stats.bootstrap((x,), lambda s, axis: scipy_stats.trim_mean(s, 0.25, axis=axis), n_resamples=2000,
+            ci = scipy_stats.bootstrap((x,), lambda s, axis: scipy_stats.trim_mean(s, 0.25, axis=axis),
+                                       n_resamples=2000,
                                        method="percentile", rng=np.random.default_rng(5)).confidence_interval
             assert (row["IQM 95% CI low"], row["IQM 95% CI high"]) == pytest.approx((ci.low, ci.high))
             assert row["failure rate (below 1.5 x PI)"] == pytest.approx(np.mean(x < 1.5 * PI[case]))
@@ -100,7 +104,8 @@ def test_probability_counts_ties_as_half_and_needs_a_common_seed():
 
 def test_paper_table_reports_the_best_seed_on_the_selection_case_everywhere():
     results = sweep_results()
-    made = tables.paper_table(results, PI, selection_case="validation", test_cases=["validation", "steady-state", "load-steps"])
+    made = tables.paper_table(results, PI, selection_case="validation", test_cases=["validation", "steady-state",
+                                                                                    "load-steps"])
     table = made.table
     assert list(table.columns) == ["best SEC", "best DDPG", "PI", "best SEC over best DDPG (%)"]
     assert list(table.index) == ["validation", "steady-state", "load-steps"]
@@ -146,7 +151,8 @@ def test_write_table_gives_csv_at_full_precision_and_markdown_and_booktabs_latex
                          index=pd.Index(["steady_state", "validation"], name="test case"))
     files = tables.write_table(table, tmp_path / "sub" / "t", absent="n/a (not run)")
     back = pd.read_csv(files.csv, index_col=0)
-    assert back.loc["steady_state", "mean_reward"] == "-0.0274449123" and back.loc["validation", "mean_reward"] == "n/a (not run)"
+    assert back.loc["steady_state", "mean_reward"] == "-0.0274449123" and back.loc["validation",
+                                                                                   "mean_reward"] == "n/a (not run)"
     markdown = files.markdown.read_text()
     assert "-0.027445" in markdown and "n/a (not run)" in markdown
     latex = files.latex.read_text()

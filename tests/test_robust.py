@@ -3,7 +3,7 @@ and their selection rule, budget accounting, seed pools, bad input.
 
 The cheap problem is the grid PI on a few short episodes of the HPO test case, re-seeded per seed
 (new loads, initial states and noise): a multi-seed trial without training. Trials run in this
-process through the workers' trial loop (hpo.workers.run_trials), as a worker would run them.
+process through the workers' trial loop (hpo.execution.workers.run_trials), as a worker would run them.
 """
 import json
 import math
@@ -19,17 +19,21 @@ from optuna.trial import TrialState
 
 from envs.grid.pi import GridCascadePI, GridPIGains
 from envs.registry import get_benchmark
-from hpo import storage, studies, workers
-from hpo.cli import main
+from hpo.cli.main import main
+from hpo.execution import pool, storage, workers
+from hpo.studies import definition as study_definition
 from hpo.studies import objectives
+from hpo.studies import results as study_results
+from hpo.studies import store as study_store
 from hpo.studies.definition import ObjectiveSpec
-from hpo.studies.engine import SEED_POOL_ATTR, store_definition
+from hpo.studies.store import SEED_POOL_ATTR, store_definition
 
 PAPER = {"voltage_kp": 0.0, "voltage_ki": 182.0, "current_kp": 0.0308, "current_ki": 13.3584}
 # a clearly worse cascade: a weak voltage integrator and a sluggish current loop
 DETUNED = {"voltage_kp": 0.0, "voltage_ki": 5.0, "current_kp": 0.003, "current_ki": 1.0}
 SEARCH = {"voltage_kp": {"low": 0.0, "high": 0.5}, "voltage_ki": {"low": 1.0, "high": 2000.0, "log": True},
-          "current_kp": {"low": 1e-3, "high": 0.3, "log": True}, "current_ki": {"low": 0.1, "high": 1000.0, "log": True}}
+          "current_kp": {"low": 1e-3, "high": 0.3, "log": True}, "current_ki": {"low": 0.1, "high": 1000.0,
+                                                                                "log": True}}
 OPTIONS = {"episodes": 2, "episode_steps": 200}
 
 
@@ -43,16 +47,16 @@ def definition_file(tmp_path: Path, objective, **extra) -> Path:
 
 def run_in_process(tmp_path: Path, path: Path, enqueued: list[dict], name: str = "s"):
     """Create study `name` of definition `path`, enqueue `enqueued` and run them in this process."""
-    definition = studies.load_definition(path)
+    definition = study_definition.load_definition(path)
     url = f"sqlite:///{tmp_path / 'studies.db'}"
     opened = storage.open_storage(url, create=True, **definition.lease.storage_options())
     study = storage.create_study(opened, name, definition.directions)
     store_definition(study, definition, str(path), {})
     for params in enqueued:
         study.enqueue_trial(params)
-    study, definition = studies.open_study(url, name)
-    workers.run_trials(workers.Worker(0, 0), study, definition.problem.objective(definition), budget=len(enqueued),
-                       policy=definition.lease, trial_seed=definition.trial_seed, signals=workers.StopSignals())
+    study, definition = study_store.open_study(url, name)
+    workers.run_trials(pool.Worker(0), study, definition.problem.objective(definition), budget=len(enqueued),
+                       policy=definition.lease, trial_seed=definition.trial_seed, signals=pool.StopSignals())
     return study, definition, url
 
 
@@ -66,6 +70,7 @@ def direct_pi(gains: dict, seed: int):
     ("mean", {}), ("median", {}), ("iqm", {}), ("quantile", {"quantile": 0.25}),
     ("median_failures", {"failure": {"threshold": None}}), ("failure_rate", {"failure": {"threshold": None}}),
 ])
+@pytest.mark.slow
 def test_a_3_seed_trial_stores_its_seeds_and_aggregates_them(tmp_path, aggregate, extra):
     seeds = [1000, 1001, 1002]
     direct = [direct_pi(PAPER, seed) for seed in seeds]
@@ -124,6 +129,7 @@ def test_reseeded_test_cases_differ_per_seed_and_repeat_per_seed():
     assert not set(a) & set(b) and not set(a) & set(test_case.episode_seeds)
 
 
+@pytest.mark.slow
 def test_wilcoxon_stops_a_clearly_worse_configuration_before_its_last_seed(tmp_path):
     objective = {"test_case": "hpo", "options": {"episodes": 1, "episode_steps": 200}, "seeds_per_trial": 8,
                  "seed_pool": "0-99", "metric": "mean_reward_noise_free", "aggregate": "median"}
@@ -138,7 +144,7 @@ def test_wilcoxon_stops_a_clearly_worse_configuration_before_its_last_seed(tmp_p
     assert sorted(worse.intermediate_values) == [0, 1, 2, 3]
     assert worse.user_attrs["eval_steps"] == 4 * 200          # the pruned trial's spend counts
     assert same.state == TrialState.COMPLETE                  # an equal configuration is not pruned
-    status = studies.status("s", storage_url=url)
+    status = study_results.status("s", storage_url=url)
     assert status.spent["eval_steps"] == (8 + 4 + 8) * 200
     assert "over 8 seeds" in status.text() and "spent:" in status.text()
 
@@ -150,6 +156,7 @@ def pareto(values: dict[int, tuple[float, float]], directions) -> set[int]:
     return {n for n, v in values.items() if not any(better(w, v) for m, w in values.items() if m != n)}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("select", [{"objective": 1}, {"weights": [1.0, 100.0]}])
 def test_multi_objective_best_writes_the_configuration_its_rule_selects(tmp_path, capsys, select):
     objective = [{"test_case": "hpo", "options": OPTIONS, "seeds_per_trial": 2, "seed_pool": "0-99",
@@ -169,7 +176,7 @@ def test_multi_objective_best_writes_the_configuration_its_rule_selects(tmp_path
     out = tmp_path / "best.yaml"
     assert main(["study", "best", "s", "--out", str(out), "--storage", url]) == 0
     assert yaml.safe_load(out.read_text())["config"] == pytest.approx(trials[chosen].params)
-    frame = studies.export("s", fmt="csv", out=tmp_path / "t.csv", storage_url=url)
+    frame = study_results.export("s", fmt="csv", out=tmp_path / "t.csv", storage_url=url)
     frame = pd.read_csv(frame)
     assert set(frame.loc[frame["pareto"], "number"]) == front
     assert [json.loads(v) for v in frame["seed_values"]] == [t.user_attrs["seed_rms_error"] for t in trials]
@@ -184,10 +191,10 @@ def test_the_seed_pool_is_recorded_for_sweeps(tmp_path):
     objective = {"test_case": "hpo", "options": OPTIONS, "seed_pool": "40-49"}
     study, _, _ = run_in_process(tmp_path, definition_file(tmp_path, objective), [PAPER])
     assert study.user_attrs[SEED_POOL_ATTR] == {"low": 40, "high": 49}
-    default = studies.load_definition(definition_file(tmp_path, {"options": OPTIONS}, seed=7))
+    default = study_definition.load_definition(definition_file(tmp_path, {"options": OPTIONS}, seed=7))
     assert default.objective.seed_pool.text() == "1007000-1007999"
     # agent trials draw distinct seeds from the pool with their own seed, reproducibly
-    agent = studies.parse_definition({"benchmark": "grid", "method": "ddpg", "budget_steps": 100,
+    agent = study_definition.parse_definition({"benchmark": "grid", "method": "ddpg", "budget_steps": 100,
                                       "objective": {"seeds_per_trial": 3, "seed_pool": "0-9"}})
     draws = [agent.seeds_of(s) for s in (0, 1, 0)]
     assert draws[0] == draws[2] and draws[0] != draws[1]
@@ -198,7 +205,8 @@ def test_the_seed_pool_is_recorded_for_sweeps(tmp_path):
     ({"seeds_per_trial": 1}, {"pruner": {"name": "wilcoxon"}}, "needs objective.seeds_per_trial >= 2"),
     ({"seeds_per_trial": 3}, {"pruner": {"name": "median"}}, "method pi trains nothing"),
     ({"seeds_per_trial": 3}, {"pruner": {"name": "median", "axis": "seeds"}}, "pruner median prunes on training_steps"),
-    ({"seeds_per_trial": 3}, {"pruner": {"name": "wilcoxon", "p_threshold": 1.5}}, "p_threshold = 1.5 must be in (0, 1)"),
+    ({"seeds_per_trial": 3}, {"pruner": {"name": "wilcoxon", "p_threshold": 1.5}},
+     "p_threshold = 1.5 must be in (0, 1)"),
     ({"aggregate": "failure_rate"}, {}, "needs objective.failure"),
     ({"failure": {"threshold": 1, "baseline_factor": 2}}, {}, "exactly one of baseline_factor"),
     ({"seed_pool": "9-3"}, {}, "seed_pool = '9-3'"),
@@ -226,8 +234,8 @@ def test_the_definition_round_trips_with_every_new_setting(tmp_path):
                   "metric": "rms_error", "aggregate": "quantile", "quantile": 0.1,
                   "failure": {"baseline_factor": 2.0}},
                  {"metric": "rms_error", "aggregate": "failure_rate"}]
-    definition = studies.load_definition(definition_file(tmp_path, objective, select={"weights": [1, 0.5]}))
-    assert studies.parse_definition(definition.to_dict()) == definition
+    definition = study_definition.load_definition(definition_file(tmp_path, objective, select={"weights": [1, 0.5]}))
+    assert study_definition.parse_definition(definition.to_dict()) == definition
     assert definition.directions == ("minimize", "minimize")
 
 

@@ -16,10 +16,13 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from envs.registry import get_test_case
 from envs.wrappers import penalty_scale
-from hpo import agents, schema
-from hpo.cli import main
-from hpo.runs import read_run_record
-from hpo.training import EVAL_COLUMNS, train
+from hpo.agents import build, runfile, schema
+from hpo.agents.curve import EVAL_COLUMNS
+from hpo.agents.rundir import read_run_record
+from hpo.agents.training import train
+from hpo.cli.main import main
+
+from helpers import one_error_line
 
 pytestmark = pytest.mark.slow
 
@@ -37,13 +40,6 @@ def run_file(tmp_path, steps=400, **extra):
                     + "".join(f"{k}: {v}\n" for k, v in extra.items())
                     + "config:\n" + "".join(f"  {k}: {v}\n" for k, v in TINY.items()))
     return path
-
-
-def one_error_line(capsys):
-    err = capsys.readouterr().err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("sec-hpo: error: "), err
-    return lines[0]
 
 
 @pytest.fixture(scope="module")
@@ -125,7 +121,7 @@ def test_periodic_evaluation_and_the_curve_columns(tmp_path):
     curve = result.curve
     assert curve[["actor_loss", "critic_loss"]].notna().all().all()       # updates start at step 100
     # the rate of the actor's last update, at most train_freq = 2 steps before the row's step
-    schedule = agents.learning_rate_schedule(spec.config)
+    schedule = build.learning_rate_schedule(spec.config)
     for step, rate in zip(curve["step"], curve["learning_rate"]):
         assert schedule.at_fraction(step / 600) <= rate <= schedule.at_fraction((step - 2) / 600)
     c = spec.config
@@ -156,14 +152,14 @@ def test_a_killed_run_with_evaluations_resumes_to_the_same_eval_csv(tmp_path):
 
 def test_a_run_file_seed_is_the_default_and_seed_overrides_it(tmp_path):
     path = run_file(tmp_path, steps=150, seed=5)
-    assert schema.load_run_file(path)[1] == 5
+    assert runfile.load_run_file(path)[1] == 5
     assert main(["train", "--config", str(path), "--out", str(tmp_path / "a"), "--no-progress"]) == 0
     assert read_run_record(tmp_path / "a").seed == 5
     assert main(["train", "--config", str(path), "--seed", "6", "--out", str(tmp_path / "b"), "--no-progress"]) == 0
     assert read_run_record(tmp_path / "b").seed == 6
     bad = run_file(tmp_path, seed=-3)
     with pytest.raises(schema.InputError, match=r"tiny.yaml: seed = -3 must be an integer in \[0, 4294967295\]"):
-        schema.load_run_file(bad)
+        runfile.load_run_file(bad)
 
 
 # --- item 6: no SB3 temp folder, no progress bar off a terminal --------------------------------

@@ -1,12 +1,12 @@
-"""Run records and run names (hpo.runs): the config.json round trip, its validation, run_id."""
+"""Run records and run names (hpo.agents.rundir): the config.json round trip, its validation, run_id."""
 import json
 
 import pytest
 
 from envs.errors import InputError
-from hpo import schema
-from hpo.cli import main
-from hpo.runs import RunDirectory, RunRecord, read_run_record, run_id
+from hpo.agents import schema
+from hpo.agents.rundir import RunDirectory, RunRecord, read_run_record, run_id
+from hpo.cli.main import main
 
 
 def record(**config):

@@ -12,14 +12,16 @@ import pytest
 from optuna.trial import TrialState
 
 from envs.errors import InputError
-from hpo import lease, storage, studies, sweeps
-from hpo.cli import main
-from test_postgres import assert_same_trials
-from test_studies import pi_study
-from test_sweeps import run_file
+from hpo.cli.main import main
+from hpo.execution import lease, storage
+from hpo.sweeps import engine as sweep_engine
+from hpo.sweeps import results as sweep_results
+
+from helpers import REPO, assert_same_trials, per_seed, pi_study, trials_per_cell
+from helpers import command as cli
+from helpers import sweep_run_file as run_file
 
 pytestmark = pytest.mark.slow
-REPO = Path(__file__).resolve().parents[1]
 SEEDS = "0-1"
 
 
@@ -28,22 +30,8 @@ def dask_or_skip():
 
 
 def sweep_args(tmp_path: Path, url: str, name: str, seeds: str = SEEDS, **extra) -> dict:
-    return dict(config=str(run_file(tmp_path)), methods=["sec-ddpg", "ddpg"], seeds=seeds, workers=2, name=name,
+    return dict(source=str(run_file(tmp_path)), methods=["sec-ddpg", "ddpg"], seeds=seeds, workers=2, name=name,
                 test_cases=["steady-state"], storage_url=url, root=tmp_path / name, progress=False, **extra)
-
-
-def per_seed(url: str, name: str) -> dict:
-    cells = sweeps.results(name, storage_url=url).cells
-    assert (cells["state"] == "done").all(), cells[["method", "seed", "state", "error"]].to_string()
-    columns = [c for c in cells.columns if c.startswith("steady-state:")]
-    return {(row["method"], row["seed"]): tuple(row[c] for c in columns) for _, row in cells.iterrows()}
-
-
-def trials_per_cell(url: str, name: str) -> dict[str, list]:
-    cells: dict[str, list] = {}
-    for t in storage.load_study(storage.open_storage(url), name).get_trials():
-        cells.setdefault(t.user_attrs["cell"]["key"], []).append(t)
-    return cells
 
 
 def running_cells(url: str, name: str, attr: str) -> list:
@@ -66,18 +54,12 @@ def wait_for(condition, timeout_s: float = 240.0, what: str = "the sweep to get 
     pytest.fail(f"timed out waiting for {what}")
 
 
-def cli(tmp_path: Path, *args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "hpo.cli", *args], cwd=tmp_path, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(REPO)},
-                            start_new_session=True)
-
-
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     """An uninterrupted sweep of 2 methods x 2 seeds with the local executor, on SQLite."""
     tmp_path = tmp_path_factory.mktemp("reference")
     url = f"sqlite:///{tmp_path / 'ref.db'}"
-    sweeps.run(**sweep_args(tmp_path, url, "ref"))
+    sweep_engine.run(**sweep_args(tmp_path, url, "ref"))
     return url, per_seed(url, "ref")
 
 
@@ -85,7 +67,7 @@ def reference(tmp_path_factory):
 def test_a_sweep_on_dask_gives_the_per_seed_metrics_of_the_local_executor(reference, tmp_path):
     dask_or_skip()
     url = f"sqlite:///{tmp_path / 'd.db'}"
-    sweeps.run(**sweep_args(tmp_path, url, "d"), executor="dask")
+    sweep_engine.run(**sweep_args(tmp_path, url, "d"), executor="dask")
     assert per_seed(url, "d") == reference[1]
     cells = trials_per_cell(url, "d")
     assert all(len(trials) == 1 and trials[0].state == TrialState.COMPLETE for trials in cells.values())
@@ -106,7 +88,7 @@ def test_killing_a_dask_worker_mid_cell_then_resume_trains_nothing_twice(referen
     _, err = driver.communicate(timeout=600)
     assert driver.returncode == 0, err
 
-    sweeps.resume("k", storage_url=url, progress=False)
+    sweep_engine.resume("k", storage_url=url, progress=False)
     cells = trials_per_cell(url, "k")
     # dask ran the killed cell's objective again on a live worker, under the same trial
     assert all(len(trials) == 1 and trials[0].state == TrialState.COMPLETE for trials in cells.values())
@@ -158,7 +140,7 @@ def test_a_study_on_dask_keeps_its_exact_budget(tmp_path):
 
 @pytest.mark.postgres
 def test_two_sweep_workers_on_postgres_survive_kill_9_and_sigterm(reference, tmp_path, postgres_url):
-    sweeps.run(**sweep_args(tmp_path, postgres_url, "p", seeds="0-2"), create_only=True)
+    sweep_engine.run(**sweep_args(tmp_path, postgres_url, "p", seeds="0-2"), create_only=True)
     first, second = (cli(tmp_path, "sweep", "worker", "p", "--index", str(i), "--storage", postgres_url)
                      for i in (0, 1))
 
@@ -176,7 +158,7 @@ def test_two_sweep_workers_on_postgres_survive_kill_9_and_sigterm(reference, tmp
     assert second.returncode == 130 and "failed and re-queued" in err, err
     first.communicate(timeout=30)
 
-    sweeps.resume("p", storage_url=postgres_url, progress=False)
+    sweep_engine.resume("p", storage_url=postgres_url, progress=False)
     trials = {t.number: t for t in storage.load_study(storage.open_storage(postgres_url), "p").get_trials()}
     cells = trials_per_cell(postgres_url, "p")
     assert len(cells) == 6 and all(ts[-1].state == TrialState.COMPLETE for ts in cells.values())
@@ -195,19 +177,21 @@ def test_storage_copy_of_a_sweep_to_postgres_and_back_keeps_every_cell(reference
     back_url = f"sqlite:///{tmp_path / 'back.db'}"
     assert main(["storage", "copy", url, postgres_url, "--study", "ref"]) == 0
     assert main(["storage", "copy", postgres_url, back_url]) == 0
-    original = sweeps.results("ref", storage_url=url)
+    original = sweep_results.results("ref", storage_url=url)
     for copy_url in (postgres_url, back_url):
-        copy = sweeps.results("ref", storage_url=copy_url)
+        copy = sweep_results.results("ref", storage_url=copy_url)
         assert copy.cells.equals(original.cells) and copy.baseline == original.baseline
         assert_same_trials(storage.load_study(storage.open_storage(copy_url), "ref").get_trials(),
                            storage.load_study(storage.open_storage(url), "ref").get_trials())
-        assert sweeps.status("ref", storage_url=copy_url).runs == sweeps.status("ref", storage_url=url).runs
+        assert sweep_results.status("ref", storage_url=copy_url).runs == sweep_results.status("ref",
+                                                                                              storage_url=url).runs
 
 
 def test_study_workers_started_on_a_created_study_run_it_to_its_budget(tmp_path):
     url = f"sqlite:///{tmp_path / 'w.db'}"
-    assert main(["study", "launch", str(pi_study(tmp_path / "pi.yaml", trials=6)), "--name", "pi", "--create-only",
-                 "--storage", url]) == 0
+    # trials long enough that the later of the two workers starts before the first has run them all
+    path = pi_study(tmp_path / "pi.yaml", trials=6, episodes=2, episode_steps=4000)
+    assert main(["study", "launch", str(path), "--name", "pi", "--create-only", "--storage", url]) == 0
     assert storage.load_study(storage.open_storage(url), "pi").get_trials() == []
     workers = [cli(tmp_path, "study", "worker", "pi", "--index", str(i), "--storage", url) for i in (0, 1)]
     for worker in workers:
@@ -228,8 +212,8 @@ def any_url(request, tmp_path):
 
 def test_two_workers_never_take_the_same_queued_trial(any_url):
     """optuna's ask (WAITING -> RUNNING) is a read-check-write: it must run in one transaction."""
-    import threading
     import collections
+    import threading
 
     study = storage.create_study(storage.open_storage(any_url, create=True), "q")
     for i in range(120):

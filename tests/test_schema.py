@@ -8,7 +8,7 @@ import pytest
 
 from envs.errors import InputError
 from envs.wrappers import SecConfig
-from hpo import agents, schema
+from hpo.agents import build, runfile, schema, search
 
 STUDIES = Path(__file__).resolve().parents[1] / "studies" / "runs"
 
@@ -78,7 +78,7 @@ def test_suggest_has_a_static_search_space_and_valid_configs():
     configs = []
     for _ in range(40):
         trial = study.ask()
-        configs.append(schema.suggest(trial, "sec-ddpg"))
+        configs.append(search.suggest(trial, "sec-ddpg"))
         study.tell(trial, 0.0)
     distributions = [t.distributions for t in study.trials]
     assert all(d == distributions[0] for d in distributions)    # what Optuna's samplers need
@@ -93,7 +93,7 @@ def test_suggest_has_a_static_search_space_and_valid_configs():
 def test_suggest_maps_derived_parameters_and_respects_fixed_values():
     trial = optuna.trial.FixedTrial({"lr_decay_start": 0.2, "lr_decay_duration": 0.5,
                                      "learning_rate": 1e-3, "final_lr_ratio": 0.1})
-    config = schema.suggest(trial, "ddpg", searched=["lr_decay_start", "lr_decay_end", "learning_rate",
+    config = search.suggest(trial, "ddpg", searched=["lr_decay_start", "lr_decay_end", "learning_rate",
                                                       "final_learning_rate"], fixed={"batch_size": 64})
     assert config["lr_decay_end"] == pytest.approx(0.2 + 0.5 * 0.8)
     assert config["final_learning_rate"] == pytest.approx(1e-4)
@@ -104,10 +104,10 @@ def test_suggest_maps_derived_parameters_and_respects_fixed_values():
 def test_suggest_rejects_sec_fields_for_ddpg_and_overlaps():
     study = optuna.create_study()
     with pytest.raises(InputError, match="penalty_i is a SEC hyperparameter"):
-        schema.suggest(study.ask(), "ddpg", searched=["penalty_i"])
+        search.suggest(study.ask(), "ddpg", searched=["penalty_i"])
     with pytest.raises(InputError, match="gamma is both searched and fixed"):
-        schema.suggest(study.ask(), "ddpg", searched=["gamma"], fixed={"gamma": 0.9})
-    ddpg_space = schema.search_fields("ddpg")
+        search.suggest(study.ask(), "ddpg", searched=["gamma"], fixed={"gamma": 0.9})
+    ddpg_space = search.search_fields("ddpg")
     assert "integrator_gain" not in ddpg_space and "learning_starts" not in ddpg_space
 
 
@@ -118,11 +118,11 @@ def test_study_files_are_valid_and_paper_files_are_the_paper_config():
                                       for b in ("grid", "drive") for m in ("sec", "ddpg")} \
         | {"tiny_grid_sec", "tiny_drive_sec"}  # the demo pipeline's (studies/paper/demo.yaml)
     for path in files:
-        spec = schema.read_run_file(path)
+        spec = runfile.read_run_file(path)
         if path.stem.startswith("paper_"):
             assert spec.config == schema.paper_config(spec.benchmark, spec.method)
             assert spec.steps == schema.PAPER_STEPS
-    authors = schema.read_run_file(STUDIES / "authors_grid_sec.yaml")
+    authors = runfile.read_run_file(STUDIES / "authors_grid_sec.yaml")
     assert authors.steps == 500_000
     assert authors.config["anti_windup_gain"] == pytest.approx(0.311 * 0.661, abs=1e-4)
     assert authors.config["lr_decay_end"] == pytest.approx(0.275 + 0.324)
@@ -130,17 +130,17 @@ def test_study_files_are_valid_and_paper_files_are_the_paper_config():
 
 def test_run_file_errors(tmp_path):
     with pytest.raises(FileNotFoundError):
-        schema.read_run_file(tmp_path / "missing.yaml")
+        runfile.read_run_file(tmp_path / "missing.yaml")
     bad = tmp_path / "bad.yaml"
     bad.write_text("benchmark: grid\nbudget: 10\n")
     with pytest.raises(InputError, match="unknown key 'budget'"):
-        schema.read_run_file(bad)
+        runfile.read_run_file(bad)
     bad.write_text("method: ddpg\nconfig:\n  integrator_gain: 0.3\n")
     with pytest.raises(InputError, match="integrator_gain is a SEC hyperparameter"):
-        schema.read_run_file(bad)
+        runfile.read_run_file(bad)
     # command-line overrides win over the file, and config overrides merge into it
     bad.write_text("method: ddpg\nsteps: 1000\nconfig:\n  batch_size: 64\n")
-    spec = schema.read_run_file(bad, steps=2000, method=None, config={"tau": "0.01"})
+    spec = runfile.read_run_file(bad, steps=2000, method=None, config={"tau": "0.01"})
     assert (spec.steps, spec.method, spec.config["batch_size"], spec.config["tau"]) == (2000, "ddpg", 64, 0.01)
 
 
@@ -149,12 +149,12 @@ SEC_FIELDS = [f.name for f in dataclasses.fields(SecConfig) if f.name != "total_
 
 def test_sec_config_is_the_schemas_values_for_every_sec_field():
     config = schema.paper_config("grid", "sec-ddpg")
-    sec = agents.sec_config(config, "sec-ddpg", total_steps=1000)
+    sec = build.sec_config(config, "sec-ddpg", total_steps=1000)
     assert set(SEC_FIELDS) <= set(schema.FIELDS)                  # named as the schema's fields
     assert {name: getattr(sec, name) for name in SEC_FIELDS} == {name: schema.FIELDS[name].default
                                                                   for name in SEC_FIELDS}
     assert sec.total_steps == 1000
-    assert agents.sec_config(schema.paper_config("grid", "ddpg"), "ddpg", total_steps=1000) is None
+    assert build.sec_config(schema.paper_config("grid", "ddpg"), "ddpg", total_steps=1000) is None
 
 
 @pytest.mark.parametrize("name", SEC_FIELDS)
@@ -167,4 +167,4 @@ def test_a_changed_schema_default_reaches_validate_and_sec_config(name, monkeypa
     config = schema.validate({}, "sec-ddpg")
     assert config[name] == new.default != old.default
     assert schema.RunSpec(config={}).config[name] == new.default
-    assert getattr(agents.sec_config(config, "sec-ddpg", total_steps=1000), name) == new.default
+    assert getattr(build.sec_config(config, "sec-ddpg", total_steps=1000), name) == new.default

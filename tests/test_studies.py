@@ -4,14 +4,15 @@ The PI study (no training) exercises the engine; its objective is cut to a few s
 the definition files written here. One agent study checks the training objective end to end.
 """
 import os
+import shutil
 import signal
 import sqlite3
 import subprocess
 import sys
+import tempfile
 import time
 import warnings
 from pathlib import Path
-from typing import Callable
 
 import optuna
 import pandas as pd
@@ -20,43 +21,22 @@ import yaml
 from optuna.trial import TrialState
 
 from envs.errors import InputError
-from hpo import lease, schema, storage, studies, workers
-from hpo.cli import main
+from hpo.agents import runfile, schema, search
+from hpo.cli.main import main
+from hpo.execution import lease, pool, sqlite, storage, workers
+from hpo.studies import definition as study_definition
+from hpo.studies import engine as study_engine
+from hpo.studies import fingerprint as study_fingerprint
+from hpo.studies import problem as study_problem
+from hpo.studies import results as study_results
+from hpo.studies import store as study_store
 
-PI_SEARCH = {
-    "voltage_kp": {"low": 0.0, "high": 0.5},
-    "voltage_ki": {"low": 1.0, "high": 2000.0, "log": True},
-    "current_kp": {"low": 1e-3, "high": 0.3, "log": True},
-    "current_ki": {"low": 0.1, "high": 1000.0, "log": True},
-}
-REPO = Path(__file__).resolve().parents[1]
-
-
-def pi_study(path: Path, *, trials=6, workers=2, episodes=2, episode_steps=200, **extra) -> Path:
-    definition = {"benchmark": "grid", "method": "pi", "trials": trials, "workers": workers,
-                  "search": PI_SEARCH, "sampler": {"name": "tpe", "startup_trials": 3},
-                  "objective": {"options": {"episodes": episodes, "episode_steps": episode_steps}},
-                  "lease": {"heartbeat_s": 1, "grace_s": 5}, **extra}
-    path.write_text(yaml.safe_dump(definition))
-    return path
-
-
-def url_of(tmp_path: Path) -> str:
-    return f"sqlite:///{tmp_path / 'studies.db'}"
+from helpers import PI_SEARCH, REPO, freeze_a_running_trial, pi_study, running_trials, url_of
 
 
 def load(tmp_path: Path, name: str) -> optuna.Study:
     # what optuna-dashboard does: a plain optuna storage on the same file
     return optuna.load_study(study_name=name, storage=url_of(tmp_path))
-
-
-def running_trials(tmp_path: Path, name: str) -> list:
-    """The RUNNING trials of a study that another process is creating and running (none yet: [])."""
-    try:
-        study = storage.load_study(storage.open_storage(url_of(tmp_path)), name)
-    except InputError:
-        return []
-    return study.get_trials(states=(TrialState.RUNNING,))
 
 
 def start_launch(tmp_path: Path, path: Path, *flags: str) -> subprocess.Popen:
@@ -67,9 +47,10 @@ def start_launch(tmp_path: Path, path: Path, *flags: str) -> subprocess.Popen:
                             start_new_session=True)
 
 
+@pytest.mark.slow
 def test_two_workers_share_one_sqlite_file(tmp_path, capfd):
     path = pi_study(tmp_path / "pi.yaml", trials=8)
-    result = studies.launch(path, name="pi", storage_url=url_of(tmp_path), enqueue_paper=True)
+    result = study_engine.launch(path, name="pi", storage_url=url_of(tmp_path), enqueue_paper=True)
     output = capfd.readouterr()
     assert "locked" not in output.out + output.err
     study = load(tmp_path, "pi")
@@ -84,53 +65,35 @@ def test_two_workers_share_one_sqlite_file(tmp_path, capfd):
     with sqlite3.connect(tmp_path / "studies.db") as connection:
         assert connection.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     # the stored definition and provenance
-    assert study.user_attrs["fingerprint"] == studies.fingerprint(studies.load_definition(path))
+    assert study.user_attrs["fingerprint"] == study_fingerprint.fingerprint(study_definition.load_definition(path))
     assert {"versions", "git_revision"} <= set(study.user_attrs["provenance"])
 
     # status, export and best read the same study
     assert main(["study", "status", "pi", "--storage", url_of(tmp_path)]) == 0
     assert f"{len(trials)}/8 finished" in capfd.readouterr().out
     for fmt in ("csv", "parquet"):
-        out = studies.export("pi", fmt=fmt, out=tmp_path / f"t.{fmt}", storage_url=url_of(tmp_path))
+        out = study_results.export("pi", fmt=fmt, out=tmp_path / f"t.{fmt}", storage_url=url_of(tmp_path))
         frame = pd.read_csv(out) if fmt == "csv" else pd.read_parquet(out)
         # one row per trial: a worker racing for the last slot may add a given-back FAIL trial
         assert len(frame) == len(study.get_trials())
         assert (frame["state"] == "COMPLETE").sum() == len(trials)
         assert {"state", "value", "duration_s", "attr_seed", "attr_worker", "attr_objective_s",
                 "params_voltage_ki"} <= set(frame.columns)
-    best = yaml.safe_load(studies.best("pi", out=tmp_path / "best.yaml", storage_url=url_of(tmp_path)).read_text())
+    best = yaml.safe_load(study_results.best("pi", out=tmp_path / "best.yaml",
+                                             storage_url=url_of(tmp_path)).read_text())
     assert best["method"] == "pi" and set(best["config"]) == set(PI_SEARCH)
 
 
-def freeze_a_running_trial(running: Callable[[], list], launcher: subprocess.Popen):
-    """A RUNNING trial whose objective has drawn all its gains (one killed before that has fewer to
-    keep), with its worker frozen (SIGSTOP) and checked to still hold it: a trial that finished
-    between the poll and the signal would not be a killed trial."""
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        time.sleep(0.1)
-        candidates = [t for t in running() if "pid" in t.user_attrs and len(t.params) == len(PI_SEARCH)]
-        if not candidates:
-            continue
-        pid = candidates[0].user_attrs["pid"]
-        os.kill(pid, signal.SIGSTOP)
-        still = [t for t in running() if t.number == candidates[0].number]
-        if still:
-            return still[0]
-        os.kill(pid, signal.SIGCONT)
-    launcher.kill()
-    pytest.fail(f"no trial started: {launcher.communicate()}")
-
-
+@pytest.mark.slow
 def test_kill_9_a_worker_then_resume(tmp_path):
     path = pi_study(tmp_path / "pi.yaml", trials=6, episodes=10, episode_steps=1000)
     launcher = start_launch(tmp_path, path)
-    victim = freeze_a_running_trial(lambda: running_trials(tmp_path, "pi"), launcher)
+    victim = freeze_a_running_trial(lambda: running_trials(url_of(tmp_path), "pi"), launcher)
     before = {t.number: (t.params, t.value) for t in load(tmp_path, "pi").get_trials(states=(TrialState.COMPLETE,))}
     os.kill(victim.user_attrs["pid"], signal.SIGKILL)
     launcher.communicate(timeout=120)
 
-    studies.resume("pi", storage_url=url_of(tmp_path))
+    study_engine.resume("pi", storage_url=url_of(tmp_path))
     trials = load(tmp_path, "pi").get_trials()
     assert not [t for t in trials if t.state in (TrialState.RUNNING, TrialState.WAITING)]
     assert trials[victim.number].state == TrialState.FAIL
@@ -148,33 +111,35 @@ def test_kill_9_a_worker_then_resume(tmp_path):
     assert sum(t.state == TrialState.COMPLETE for t in trials) == 6
 
 
+@pytest.mark.slow
 def test_resume_keeps_the_budget_and_workers_given_at_launch(tmp_path, capsys):
     # the file says 4 trials and 1 worker; the launch says 6 and 2, then its process group is killed
     path = pi_study(tmp_path / "pi.yaml", trials=4, workers=1, episodes=4, episode_steps=500)
     launcher = start_launch(tmp_path, path, "--trials", "6", "--workers", "2")
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and not (
-            load_if_exists(tmp_path, "pi") and len(load(tmp_path, "pi").get_trials(states=(TrialState.COMPLETE,))) >= 1):
+            load_if_exists(tmp_path, "pi") and len(load(tmp_path, "pi").get_trials(states=(TrialState.COMPLETE,
+                                                                                           ))) >= 1):
         time.sleep(0.1)
     os.killpg(launcher.pid, signal.SIGKILL)
     launcher.communicate(timeout=30)
     assert main(["study", "status", "pi", "--storage", url_of(tmp_path)]) == 0
     assert "/6 finished" in capsys.readouterr().out
-    # a worker killed between taking a trial and recording itself (hpo.workers.record_holder, a
-    # few writes) leaves a trial that is stale only after lease.grace_s (5 s here, hpo.lease):
+    # a worker killed between taking a trial and recording itself (hpo.execution.workers.record_holder, a
+    # few writes) leaves a trial that is stale only after lease.grace_s (5 s here, hpo.execution.lease):
     # wait that out, as a user resuming it would have to, rather than race it
-    if any(lease.Holder.from_attrs(t.user_attrs) is None for t in running_trials(tmp_path, "pi")):
+    if any(lease.Holder.from_attrs(t.user_attrs) is None for t in running_trials(url_of(tmp_path), "pi")):
         time.sleep(6)
-    result = studies.resume("pi", storage_url=url_of(tmp_path))
+    result = study_engine.resume("pi", storage_url=url_of(tmp_path))
     assert result.budget == 6 and result.finished == 6
-    assert studies.open_study(url_of(tmp_path), "pi")[1].workers == 2
+    assert study_store.open_study(url_of(tmp_path), "pi")[1].workers == 2
     # a budget given on the command line later wins, and stays
-    assert studies.resume("pi", storage_url=url_of(tmp_path), trials=7).finished == 7
-    assert studies.status("pi", storage_url=url_of(tmp_path)).budget == 7
+    assert study_engine.resume("pi", storage_url=url_of(tmp_path), trials=7).finished == 7
+    assert study_results.status("pi", storage_url=url_of(tmp_path)).budget == 7
 
 
 def load_if_exists(tmp_path: Path, name: str) -> bool:
-    return bool(running_trials(tmp_path, name)) or (tmp_path / "studies.db").exists() and \
+    return bool(running_trials(url_of(tmp_path), name)) or (tmp_path / "studies.db").exists() and \
         storage.study_exists(url_of(tmp_path), name)
 
 
@@ -189,18 +154,18 @@ def test_a_new_trial_beyond_the_budget_is_given_back_unrun(tmp_path, monkeypatch
         ran.append(trial.number)
         return trial.suggest_float("x", 0, 1)
 
-    run = dict(budget=2, policy=policy, trial_seed=lambda n: n, signals=workers.StopSignals())
-    workers.run_trials(workers.Worker(0, 0), study, objective, **run)
+    run = dict(budget=2, policy=policy, trial_seed=lambda n: n, signals=pool.StopSignals())
+    workers.run_trials(pool.Worker(0), study, objective, **run)
     assert ran == [0, 1]
     answers = iter([True])
     real = workers.wants_work
     monkeypatch.setattr(workers, "wants_work",
                         lambda study, budget, **options: next(answers, None) or real(study, budget, **options))
-    workers.run_trials(workers.Worker(0, 0), study, objective, **run)
+    workers.run_trials(pool.Worker(0), study, objective, **run)
     assert ran == [0, 1]
     extra = study.get_trials()[2]
     assert extra.state == TrialState.FAIL and extra.user_attrs[lease.GIVEN_BACK] and not extra.params
-    counts = studies.results.state_counts(study.get_trials())
+    counts = study_results.state_counts(study.get_trials())
     assert (counts["COMPLETE"], counts["FAIL"], counts["GIVEN_BACK"]) == (2, 0, 1)
     # with one slot left, two new running trials share it in number order, whoever looks first
     budget = 3
@@ -208,11 +173,12 @@ def test_a_new_trial_beyond_the_budget_is_given_back_unrun(tmp_path, monkeypatch
     assert [workers.over_budget(study, t, budget) for t in (second, first)] == [True, False]
 
 
+@pytest.mark.slow
 def test_sigterm_fails_running_trials_and_requeues_them(tmp_path):
     path = pi_study(tmp_path / "pi.yaml", trials=20, episodes=10, episode_steps=1000)
     launcher = start_launch(tmp_path, path)
     deadline = time.monotonic() + 60
-    while not running_trials(tmp_path, "pi") and time.monotonic() < deadline:
+    while not running_trials(url_of(tmp_path), "pi") and time.monotonic() < deadline:
         time.sleep(0.2)
     launcher.send_signal(signal.SIGTERM)
     _, err = launcher.communicate(timeout=60)
@@ -226,9 +192,10 @@ def test_sigterm_fails_running_trials_and_requeues_them(tmp_path):
     assert waiting == {t.number: t.params for t in failed}
 
 
+@pytest.mark.slow
 def test_resume_refuses_a_changed_search_space(tmp_path, capsys):
     path = pi_study(tmp_path / "pi.yaml", trials=2, workers=1)
-    studies.launch(path, storage_url=url_of(tmp_path))
+    study_engine.launch(path, storage_url=url_of(tmp_path))
     edited = yaml.safe_load(path.read_text())
     edited["search"]["voltage_ki"]["high"] = 500.0
     edited["trials"] = 3                      # the budget may change; it is not part of the fingerprint
@@ -238,8 +205,9 @@ def test_resume_refuses_a_changed_search_space(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "search space (voltage_ki [1, 2000] log -> [1, 500] log)" in err
     assert len(load(tmp_path, "pi").trials) == 2
-    studies.resume("pi", storage_url=url_of(tmp_path), force=True)
-    assert load(tmp_path, "pi").user_attrs["fingerprint"] == studies.fingerprint(studies.load_definition(path))
+    study_engine.resume("pi", storage_url=url_of(tmp_path), force=True)
+    expected = study_fingerprint.fingerprint(study_definition.load_definition(path))
+    assert load(tmp_path, "pi").user_attrs["fingerprint"] == expected
     assert len(load(tmp_path, "pi").trials) == 3
 
 
@@ -271,23 +239,37 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, text,
     assert sorted(os.listdir(tmp_path)) == before
 
 
-def test_unwritable_directory(tmp_path):
-    locked = tmp_path / "ro"
-    locked.mkdir(mode=0o500)
-    if os.access(locked, os.W_OK):
-        pytest.skip("running as root: permissions do not stop writes")
-    with pytest.raises(InputError, match="not writable"):
-        storage.check_writable(f"sqlite:///{locked / 's.db'}")
+def test_unwritable_directory(tmp_path_factory):
+    # a directory in a place every user can reach, read and enter but not write; root ignores
+    # permissions, so as root the check runs as the unprivileged user nobody (setpriv)
+    top = Path(tempfile.mkdtemp(prefix="sec-hpo-ro-"))
+    try:
+        top.chmod(0o755)
+        locked = top / "ro"
+        locked.mkdir(mode=0o555)
+        url = f"sqlite:///{locked / 's.db'}"
+        if not os.access(locked, os.W_OK):
+            with pytest.raises(InputError, match="not writable"):
+                storage.check_writable(url)
+            return
+        code = ("from hpo.execution import storage\n"
+                f"try:\n    storage.check_writable({url!r})\nexcept Exception as exc:\n    print(exc)")
+        done = subprocess.run(["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", sys.executable, "-c",
+                               code], capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO)},
+                              cwd=top, timeout=120)
+        assert "is not writable" in done.stdout, done.stdout + done.stderr
+    finally:
+        shutil.rmtree(top)
 
 
 def test_fingerprint_ignores_budget_sampler_and_workers(tmp_path):
-    base = studies.load_definition(pi_study(tmp_path / "a.yaml"))
-    other = studies.load_definition(pi_study(tmp_path / "b.yaml", trials=50, workers=4,
+    base = study_definition.load_definition(pi_study(tmp_path / "a.yaml"))
+    other = study_definition.load_definition(pi_study(tmp_path / "b.yaml", trials=50, workers=4,
                                              sampler={"name": "random"}, pruner={"name": "none"}))
-    assert studies.fingerprint(base) == studies.fingerprint(other)
-    changed = studies.load_definition(pi_study(tmp_path / "c.yaml", episodes=3))
-    assert studies.fingerprint(changed) != studies.fingerprint(base)
-    assert studies.parse_definition(base.to_dict()) == base
+    assert study_fingerprint.fingerprint(base) == study_fingerprint.fingerprint(other)
+    changed = study_definition.load_definition(pi_study(tmp_path / "c.yaml", episodes=3))
+    assert study_fingerprint.fingerprint(changed) != study_fingerprint.fingerprint(base)
+    assert study_definition.parse_definition(base.to_dict()) == base
 
 
 def test_locked_database_is_retried():
@@ -299,15 +281,15 @@ def test_locked_database_is_retried():
             raise sqlite3.OperationalError("database is locked")
         return "ok"
 
-    assert storage.retry_locked(flaky) == "ok" and len(calls) == 3
+    assert sqlite.retry_locked(flaky) == "ok" and len(calls) == 3
     with pytest.raises(sqlite3.OperationalError, match="no such table"):
-        storage.retry_locked(lambda: (_ for _ in ()).throw(sqlite3.OperationalError("no such table")))
+        sqlite.retry_locked(lambda: (_ for _ in ()).throw(sqlite3.OperationalError("no such table")))
 
 
 def test_diverged_trials_are_pruned_or_failed_with_the_reason():
     study = optuna.create_study(direction="maximize")
-    study.optimize(lambda trial: studies.diverged(trial, "loss is nan", "prune"), n_trials=1)
-    study.optimize(lambda trial: studies.diverged(trial, "loss is inf", "fail"), n_trials=1)
+    study.optimize(lambda trial: study_problem.diverged(trial, "loss is nan", "prune"), n_trials=1)
+    study.optimize(lambda trial: study_problem.diverged(trial, "loss is inf", "fail"), n_trials=1)
     pruned, failed = study.trials
     assert pruned.state == TrialState.PRUNED and pruned.user_attrs["diverged"] == "loss is nan"
     assert failed.state == TrialState.FAIL and failed.user_attrs["diverged"] == "loss is inf"
@@ -322,16 +304,16 @@ def test_code_error_halts_the_study(tmp_path):
     url = url_of(tmp_path)
     policy = lease.LeasePolicy(heartbeat_s=1, grace_s=5)
     study = storage.create_study(storage.open_storage(url, create=True, **policy.storage_options()), "broken")
-    run = dict(budget=5, policy=policy, trial_seed=lambda number: number, signals=workers.StopSignals())
+    run = dict(budget=5, policy=policy, trial_seed=lambda number: number, signals=pool.StopSignals())
     with pytest.raises(TypeError, match="a bug"):
-        workers.run_trials(workers.Worker(0, 0), study, broken_objective, **run)
+        workers.run_trials(pool.Worker(0), study, broken_objective, **run)
     trials = study.get_trials()
     assert [t.state for t in trials] == [TrialState.FAIL, TrialState.WAITING]
     assert trials[0].user_attrs["fail_reason"] == "code error: TypeError: a bug"
     assert trials[1].params == trials[0].params
     assert "TypeError: a bug" in study.user_attrs[workers.HALTED_ATTR]
     # a halted study runs nothing until resume clears the flag
-    workers.run_trials(workers.Worker(0, 0), study, broken_objective, **run)
+    workers.run_trials(pool.Worker(0), study, broken_objective, **run)
     assert len(study.get_trials()) == 2
 
 
@@ -347,8 +329,8 @@ def test_a_trial_taken_over_while_it_ran_is_dropped_not_fatal(tmp_path):
             lease.requeue(study, frozen, policy=policy, reason="no heartbeat")
         return x
 
-    workers.run_trials(workers.Worker(0, 0), study, objective, budget=2, policy=policy, trial_seed=lambda n: n,
-                       signals=workers.StopSignals())
+    workers.run_trials(pool.Worker(0), study, objective, budget=2, policy=policy, trial_seed=lambda n: n,
+                       signals=pool.StopSignals())
     states = [t.state for t in study.get_trials()]
     assert states[0] == TrialState.FAIL and states.count(TrialState.COMPLETE) == 2
     assert study.get_trials()[1].params == study.get_trials()[0].params
@@ -358,9 +340,10 @@ def raise_in_worker(worker):
     raise ValueError(f"worker {worker.index} failed")
 
 
+@pytest.mark.slow
 def test_pool_reports_a_worker_error():
-    with pytest.raises(workers.WorkerError, match="worker-0"):
-        workers.run_pool(raise_in_worker, [0])
+    with pytest.raises(pool.WorkerError, match="worker-0"):
+        pool.run_pool(raise_in_worker, 1)
 
 
 @pytest.mark.filterwarnings("ignore:Heartbeat of storage")
@@ -377,7 +360,8 @@ def test_dead_local_pid_is_stale_at_once(tmp_path):
     for key, value in dead.attrs().items():
         trial.set_user_attr(key, value)
     trial.set_user_attr("seed", 7)
-    assert [reason for _, reason in lease.stale_trials(study, policy)] == [f"worker 0 (pid {child.pid} on {holder.host}) is gone"]
+    reasons = [reason for _, reason in lease.stale_trials(study, policy)]
+    assert reasons == [f"worker 0 (pid {child.pid} on {holder.host}) is gone"]
     assert lease.reap_stale(study, policy) == [0]
     failed, retry = study.get_trials()
     assert (failed.state, retry.state) == (TrialState.FAIL, TrialState.WAITING)
@@ -395,11 +379,11 @@ def test_agent_study_with_the_paper_trial(tmp_path):
                   "objective": {"options": {"episodes": 1, "episode_steps": 100}}}
     path = tmp_path / "sec.yaml"
     path.write_text(yaml.safe_dump(definition))
-    studies.launch(path, storage_url=url_of(tmp_path), enqueue_paper=True)
+    study_engine.launch(path, storage_url=url_of(tmp_path), enqueue_paper=True)
     trials = load(tmp_path, "sec").get_trials()
     assert [t.state for t in trials] == [TrialState.COMPLETE] * 2
     paper = schema.paper_config("grid", "sec-ddpg")
-    config = schema.config_from_params(trials[0].params, "sec-ddpg", definition["fixed"])
+    config = search.config_from_params(trials[0].params, "sec-ddpg", definition["fixed"])
     for name in definition["search"]:
         assert config[name] == pytest.approx(paper[name], rel=1e-9)
     assert sorted(trials[1].intermediate_values) == [150, 300]
@@ -409,14 +393,35 @@ def test_agent_study_with_the_paper_trial(tmp_path):
     assert trials[1].user_attrs["seed_mean_reward"] == [trials[1].value]
     # evaluations: 2 = one at step 150, the last at the end (100 test steps each)
     assert trials[1].user_attrs["train_steps"] == 300 and trials[1].user_attrs["eval_steps"] == 2 * 100
-    run_file = studies.best("sec", out=tmp_path / "best.yaml", storage_url=url_of(tmp_path))
-    spec, seed = schema.load_run_file(run_file)
+    run_file = study_results.best("sec", out=tmp_path / "best.yaml", storage_url=url_of(tmp_path))
+    spec, seed = runfile.load_run_file(run_file)
     assert seed == max(trials, key=lambda t: t.value).user_attrs["seeds"][0]     # `train --config` re-trains it
     assert spec.steps == 300 and spec.config["critic_neurons"] == 16
 
 
-@pytest.mark.parametrize("name", ["grid_pi", "demo_grid_sec", "grid_sec", "drive_sec"])
-def test_study_definitions_under_studies_are_valid(name):
-    definition = studies.load_definition(REPO / "studies" / "search" / f"{name}.yaml")
+SHIPPED_STUDIES = sorted((REPO / "studies" / "search").glob("*.yaml"))
+
+
+def test_the_shipped_study_definitions_are_found():
+    assert {"grid_pi", "demo_grid_sec", "grid_sec", "drive_sec"} <= {path.stem for path in SHIPPED_STUDIES}
+
+
+@pytest.mark.parametrize("path", SHIPPED_STUDIES, ids=lambda path: path.stem)
+def test_study_definitions_under_studies_are_valid(path):
+    definition = study_definition.load_definition(path)
     assert definition.searched
-    studies.paper_params(definition)
+    definition.problem.paper_params(definition)
+
+
+@pytest.mark.parametrize("benchmark", ["grid", "drive"])
+def test_the_equal_tuning_twins_differ_only_in_the_method_and_its_sec_fields(benchmark):
+    sec, ddpg = (study_definition.load_definition(REPO / "studies" / "search" / f"equal_{benchmark}_{m}.yaml")
+                 for m in ("sec", "ddpg"))
+    assert (sec.method, ddpg.method) == ("sec-ddpg", "ddpg")
+    sec_only = {f.name for f in schema.FIELDS.values() if f.methods == schema.SEC_ONLY}
+    assert set(sec.searched) - sec_only == set(ddpg.searched) and sec_only <= set(sec.searched)
+    for key in ("benchmark", "trials", "workers", "seed", "sampler", "pruner", "objectives", "lease"):
+        assert getattr(sec, key) == getattr(ddpg, key), key
+    for key in ("algo", "engine", "budget_steps", "evaluations", "fixed"):
+        assert getattr(sec.problem, key) == getattr(ddpg.problem, key), key
+    assert sec.seeds_of(sec.trial_seed(5)) == ddpg.seeds_of(ddpg.trial_seed(5))     # the same tuning seeds

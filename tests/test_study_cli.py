@@ -19,27 +19,26 @@ import yaml
 
 from envs.errors import InputError
 from envs.grid.pi import GridPIGains
-from hpo import lease, schema, storage, studies
-from hpo.cli import main
+from hpo.agents import schema
+from hpo.cli.main import main
+from hpo.execution import lease, storage, urls
 from hpo.studies import definition as definition_module
+from hpo.studies import definition as study_definition
 from hpo.studies import engine
+from hpo.studies import engine as study_engine
+from hpo.studies import results as study_results
 from hpo.studies.agent_problem import AgentProblem
 from hpo.studies.pi_problem import PIProblem
-from test_studies import REPO, pi_study, url_of
+
+from helpers import REPO, one_error_line, pi_study, url_of
 
 ENV = {**os.environ, "PYTHONPATH": str(REPO)}
-
-
-def one_error_line(capsys) -> str:
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and err.startswith("sec-hpo: error: "), err
-    return err
 
 
 def finished_study(tmp_path: Path, **options) -> str:
     """A finished one-worker PI study in tmp_path/studies.db; returns its URL."""
     path = pi_study(tmp_path / "pi.yaml", workers=1, episodes=1, episode_steps=50, **options)
-    studies.launch(path, storage_url=url_of(tmp_path))
+    study_engine.launch(path, storage_url=url_of(tmp_path))
     return url_of(tmp_path)
 
 
@@ -67,6 +66,7 @@ def checkpointed_copy(url: str, directory: Path) -> Path:
 
 # --- item 5: --version, list, trials, SEC_HPO_STORAGE -------------------------------------------------
 
+@pytest.mark.slow
 def test_version_list_trials_and_the_storage_environment_variable(tmp_path, monkeypatch, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["--version"])
@@ -74,11 +74,11 @@ def test_version_list_trials_and_the_storage_environment_variable(tmp_path, monk
     assert re.fullmatch(r"sec-hpo \d+\.\d+\S*\n", capsys.readouterr().out)
 
     # no --storage anywhere: every command uses $SEC_HPO_STORAGE
-    monkeypatch.setenv(storage.URL_ENV, url_of(tmp_path))
+    monkeypatch.setenv(urls.URL_ENV, url_of(tmp_path))
     monkeypatch.chdir(tmp_path)
     assert main(["study", "launch", str(pi_study(tmp_path / "pi.yaml", trials=5, workers=1, episodes=1,
                                                     episode_steps=50))]) == 0
-    assert not (tmp_path / storage.DEFAULT_FILE).exists() and (tmp_path / "studies.db").exists()
+    assert not (tmp_path / urls.DEFAULT_FILE).exists() and (tmp_path / "studies.db").exists()
     trials = optuna.load_study(study_name="pi", storage=url_of(tmp_path)).get_trials()
     capsys.readouterr()
 
@@ -103,10 +103,11 @@ def test_version_list_trials_and_the_storage_environment_variable(tmp_path, monk
 
 # --- item 6: the start line, progress lines with the time left, the workers warning ---------------------
 
+@pytest.mark.slow
 def test_launch_and_resume_print_a_start_line(tmp_path, caplog, capfd):
     caplog.set_level("INFO", logger=engine.log.name)
     finished_study(tmp_path, trials=3)
-    studies.resume("pi", storage_url=url_of(tmp_path), trials=5)
+    study_engine.resume("pi", storage_url=url_of(tmp_path), trials=5)
     assert [r.getMessage() for r in caplog.records if "to run" in r.getMessage()] == [
         "study pi: 3 trials to run (0/3 finished) on 1 worker process",
         "study pi: 2 trials to run (3/5 finished) on 1 worker process"]
@@ -132,7 +133,7 @@ def test_progress_lines_give_the_time_left_at_the_pace_so_far(monkeypatch, caplo
 
 def test_more_workers_than_cores_is_warned(tmp_path, monkeypatch, caplog):
     study = optuna.create_study(study_name="s")
-    definition = studies.load_definition(pi_study(tmp_path / "pi.yaml", workers=3))
+    definition = study_definition.load_definition(pi_study(tmp_path / "pi.yaml", workers=3))
     monkeypatch.setattr(engine.os, "cpu_count", lambda: 2)
     caplog.set_level("INFO", logger=engine.log.name)
     engine._start_line(study, definition)
@@ -144,7 +145,7 @@ def test_more_workers_than_cores_is_warned(tmp_path, monkeypatch, caplog):
 # --- item 4: the trial's seed in `best --out` -----------------------------------------------------
 
 def agent_definition(**objective):
-    return studies.parse_definition({
+    return study_definition.parse_definition({
         "benchmark": "grid", "method": "sec-ddpg", "budget_steps": 1000, "search": ["learning_rate", "lr_decay_end"],
         "fixed": {"lr_decay_start": 0.2, "critic_neurons": 16}, "objective": {"options": {"episodes": 1}, **objective}})
 
@@ -163,7 +164,7 @@ def test_best_run_file_of_an_agent_study_carries_the_seed(seeds_per_trial, seeds
     data = definition.problem.best_run_file(definition, agent_trial(7, seeds))
     assert data["seed"] == seeds[0]
     assert data["config"]["lr_decay_end"] == pytest.approx(0.2 + 0.25 * 0.8)
-    # the rest of the run file is what hpo.schema validates
+    # the rest of the run file is what hpo.agents.schema validates
     spec = schema.RunSpec(**{key: value for key, value in data.items() if key != "seed"})
     assert spec.config == data["config"]
 
@@ -179,9 +180,10 @@ def test_agent_trial_config_resolves_the_sampled_names_and_keeps_fixed_fields():
     assert config["gamma"] == schema.FIELDS["gamma"].default
 
 
+@pytest.mark.slow
 def test_export_has_every_setting_of_each_trial(tmp_path):
     url = finished_study(tmp_path, trials=3, fixed={"anti_windup_gain": 2.0})
-    frame = pd.read_csv(studies.export("pi", fmt="csv", out=tmp_path / "t.csv", storage_url=url))
+    frame = pd.read_csv(study_results.export("pi", fmt="csv", out=tmp_path / "t.csv", storage_url=url))
     gains = [f.name for f in dataclasses.fields(GridPIGains)]
     assert {f"config_{name}" for name in gains} <= set(frame.columns)
     assert (frame["config_anti_windup_gain"] == 2.0).all()
@@ -207,7 +209,7 @@ def test_readme_documents_every_study_definition_key():
     section = readme_definition_section()
     example = yaml.safe_load(re.search(r"```yaml\n(.*?)```", section, re.S).group(1))
     # the documented example is a valid definition
-    parsed = studies.parse_definition(example)
+    parsed = study_definition.parse_definition(example)
     assert parsed.method == "sec-ddpg" and parsed.workers == definition_module.StudyDefinition.workers
     keys = [*definition_module.COMMON_KEYS, *AgentProblem.KEYS, *PIProblem.KEYS]
     nested = {"sampler": definition_module.SamplerSpec, "objective": definition_module.ObjectiveSpec,
@@ -224,9 +226,10 @@ def test_readme_documents_every_study_definition_key():
 
 # --- item 13: everything checked before anything is written ----------------------------------------
 
+@pytest.mark.slow
 def test_the_largest_seed_runs_its_second_trial_and_resumes(tmp_path):
     url = finished_study(tmp_path, trials=2, seed=2**32 - 1)
-    assert studies.resume("pi", storage_url=url, trials=3).finished == 3
+    assert study_engine.resume("pi", storage_url=url, trials=3).finished == 3
     trials = optuna.load_study(study_name="pi", storage=url).get_trials()
     assert [t.user_attrs["seed"] for t in trials] == [2**32 - 1, 0, 1]
 
@@ -285,6 +288,7 @@ def damaged_copy(url: str, directory: Path) -> Path:
 @pytest.mark.parametrize("command", [["status", "pi"], ["list"], ["trials", "pi"], ["resume", "pi"],
                                      ["export", "pi", "--format", "csv", "--out", "x.csv"],
                                      ["best", "pi", "--out", "x.yaml"]])
+@pytest.mark.slow
 def test_a_storage_that_is_not_a_database_or_is_damaged_is_one_line(tmp_path, capsys, command, study_copy):
     url = study_copy
     text = tmp_path / "text.db"
@@ -328,6 +332,7 @@ def read_only_mount(tmp_path: Path) -> list[str] | None:
     return ["unshare", "-m", "sh", "-c", script, "sh"]
 
 
+@pytest.mark.slow
 def test_read_only_mount(tmp_path, study_copy):
     url = study_copy
     checkpointed_copy(url, tmp_path / "ro")
@@ -342,7 +347,7 @@ def test_read_only_mount(tmp_path, study_copy):
                 (["best", "pi", "--out", str(tmp_path / "mnt" / "b.yaml")], 2, "--out: cannot write"),
                 (["resume", "pi"], 2, "is not a writable file")]
     # one process (inside the mount namespace) runs every command; a line on stderr separates them
-    script = "import sys\nfrom hpo.cli import main\n" + "".join(
+    script = "import sys\nfrom hpo.cli.main import main\n" + "".join(
         f"print('rc', main({['study', *argv, '--storage', mounted]!r}))\nprint('--', file=sys.stderr)\n"
         for argv, _, _ in commands)
     result = subprocess.run([*prefix, sys.executable, "-c", script], cwd=tmp_path, env=ENV, capture_output=True,
@@ -384,9 +389,11 @@ def test_study_names_that_are_paths_are_refused(tmp_path, capsys, name):
 
 @pytest.mark.parametrize("field", ["sampler: {name: VALUE}", "objective: {test_case: VALUE}",
                                    "search: {voltage_ki: {low: 1, high: VALUE}}", "seed: DIGITS"])
+@pytest.mark.slow
 def test_error_lines_shorten_long_values(tmp_path, capsys, field):
     search = "" if field.startswith("search") else "search: {voltage_ki: {low: 1, high: 2}}\n"
-    text = "benchmark: grid\nmethod: pi\n" + search + field.replace("VALUE", "x" * 900_000).replace("DIGITS", "9" * 900_000)
+    text = "benchmark: grid\nmethod: pi\n" + search + field.replace("VALUE", "x" * 900_000).replace("DIGITS",
+                                                                                                    "9" * 900_000)
     (tmp_path / "long.yaml").write_text(text + "\n")
     assert main(["study", "launch", str(tmp_path / "long.yaml"), "--storage", url_of(tmp_path)]) == 2
     err = one_error_line(capsys)

@@ -2,9 +2,6 @@
 apart from test seeds, failed cells, bad input. Tiny networks and budgets."""
 import json
 import os
-import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -13,76 +10,39 @@ import yaml
 from optuna.trial import TrialState
 
 from envs.errors import InputError
-from hpo import storage, studies, sweeps
-from hpo.cli import main
+from hpo.cli.main import main
+from hpo.execution import storage
+from hpo.studies import engine as study_engine
+from hpo.studies import store as study_store
+from hpo.sweeps import engine as sweep_engine
+from hpo.sweeps import results as sweep_results
+
+from helpers import TINY_SWEEP_CONFIG as TINY
+from helpers import kill_9_and_list_finished, per_seed, trials_per_cell, url_of
+from helpers import sweep_command as cli
+from helpers import sweep_run_file as run_file
 
 pytestmark = pytest.mark.slow
-REPO = Path(__file__).resolve().parents[1]
-TINY = {"actor_layers": 1, "actor_neurons": 10, "critic_layers": 1, "critic_neurons": 16, "batch_size": 16,
-        "train_freq": 50, "episode_steps": 150, "learning_starts": 50}
-
-
-def run_file(tmp_path: Path, **config) -> Path:
-    path = tmp_path / "tiny.yaml"
-    path.write_text(yaml.safe_dump({"benchmark": "grid", "method": "sec-ddpg", "steps": 300,
-                                    "config": {**TINY, **config}}))
-    return path
-
-
-def url_of(tmp_path: Path) -> str:
-    return f"sqlite:///{tmp_path / 'sweeps.db'}"
 
 
 def sweep_args(tmp_path: Path, name: str, seeds: str = "0-3", **extra) -> dict:
-    return dict(config=str(run_file(tmp_path)), methods=["sec-ddpg", "ddpg"], seeds=seeds, workers=2, name=name,
+    return dict(source=str(run_file(tmp_path)), methods=["sec-ddpg", "ddpg"], seeds=seeds, workers=2, name=name,
                 test_cases=["steady-state"], storage_url=url_of(tmp_path), root=tmp_path / name, progress=False,
                 **extra)
-
-
-def cli(tmp_path: Path, *args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "hpo.cli", "sweep", *args, "--storage", url_of(tmp_path)],
-                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONPATH": str(REPO)}, start_new_session=True)
-
-
-
-def kill_9_and_list_finished(launcher: subprocess.Popen, tmp_path: Path, name: str) -> dict[str, int]:
-    """Kill the sweep command `launcher` (its whole session) with SIGKILL; then per finished cell
-    of sweep `name`, the number of its COMPLETE trial."""
-    os.killpg(launcher.pid, signal.SIGKILL)
-    launcher.communicate(timeout=30)
-    return {key: trials[-1].number for key, trials in trials_per_cell(tmp_path, name).items()
-            if trials[-1].state == TrialState.COMPLETE}
-
-
-def per_seed(tmp_path: Path, name: str) -> dict:
-    cells = sweeps.results(name, storage_url=url_of(tmp_path)).cells
-    assert (cells["state"] == "done").all(), cells[["method", "seed", "state", "error"]].to_string()
-    columns = [c for c in cells.columns if c.startswith("steady-state:")]
-    return {(row["method"], row["seed"]): tuple(row[c] for c in columns) for _, row in cells.iterrows()}
-
-
-def trials_per_cell(tmp_path: Path, name: str) -> dict[str, list]:
-    study = storage.load_study(storage.open_storage(url_of(tmp_path)), name)
-    cells: dict[str, list] = {}
-    for t in study.get_trials():
-        if "cell" in t.user_attrs:
-            cells.setdefault(t.user_attrs["cell"]["key"], []).append(t)
-    return cells
 
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     """An uninterrupted sweep of 2 methods x 4 seeds."""
     tmp_path = tmp_path_factory.mktemp("reference")
-    result = sweeps.run(**sweep_args(tmp_path, "ref"))
+    result = sweep_engine.run(**sweep_args(tmp_path, "ref"))
     return tmp_path, result
 
 
 def test_uninterrupted_sweep_stores_every_cell(reference):
     tmp_path, result = reference
     assert {m: c["done"] for m, c in result.counts.items()} == {"sec-ddpg": 4, "ddpg": 4}
-    results = sweeps.results("ref", storage_url=url_of(tmp_path))
+    results = sweep_results.results("ref", storage_url=url_of(tmp_path))
     cells = results.cells
     assert sorted(zip(cells["method"], cells["seed"])) == sorted((m, s) for m in ("sec-ddpg", "ddpg") for s in range(4))
     assert {"steady-state:mean_reward", "steady-state:mean_reward_noise_free", "steady-state:rms_error",
@@ -96,7 +56,7 @@ def test_uninterrupted_sweep_stores_every_cell(reference):
     # the baseline once per sweep, and each trial's value is its steady-state metric
     assert results.baseline["steady-state"]["mean_reward"] == pytest.approx(-0.0274, abs=0.001)
     assert all(len(trials) == 1 and trials[0].state == TrialState.COMPLETE
-               for trials in trials_per_cell(tmp_path, "ref").values())
+               for trials in trials_per_cell(url_of(tmp_path), "ref").values())
     # status --json: a runs list of {method, seed, state, metrics}
     assert main(["sweep", "status", "ref", "--json", "--storage", url_of(tmp_path)]) == 0
 
@@ -104,66 +64,66 @@ def test_uninterrupted_sweep_stores_every_cell(reference):
 def test_kill_9_midway_then_resume_trains_only_the_missing_cells(reference, tmp_path):
     ref_path, _ = reference
     args = sweep_args(tmp_path, "k")
-    launcher = cli(tmp_path, "run", "--config", args["config"], "--methods", "sec-ddpg", "ddpg", "--seeds", "0-3",
+    launcher = cli(tmp_path, "run", "--config", args["source"], "--methods", "sec-ddpg", "ddpg", "--seeds", "0-3",
                    "--workers", "2", "--name", "k", "--testcases", "steady-state", "--root", str(tmp_path / "k"),
                    "--no-progress")
     deadline = time.monotonic() + 120
     done = 0
     while time.monotonic() < deadline and done < 2:
         time.sleep(0.2)
-        if (tmp_path / "sweeps.db").exists() and storage.study_exists(url_of(tmp_path), "k"):
-            done = sum(t[-1].state == TrialState.COMPLETE for t in trials_per_cell(tmp_path, "k").values())
-    before = kill_9_and_list_finished(launcher, tmp_path, "k")
+        if (tmp_path / "studies.db").exists() and storage.study_exists(url_of(tmp_path), "k"):
+            done = sum(t[-1].state == TrialState.COMPLETE for t in trials_per_cell(url_of(tmp_path), "k").values())
+    before = kill_9_and_list_finished(launcher, url_of(tmp_path), "k")
     assert 2 <= len(before) < 8, "the kill came too late to test anything"
 
-    sweeps.resume("k", storage_url=url_of(tmp_path), progress=False)
-    cells = trials_per_cell(tmp_path, "k")
+    sweep_engine.resume("k", storage_url=url_of(tmp_path), progress=False)
+    cells = trials_per_cell(url_of(tmp_path), "k")
     for key, number in before.items():
         assert [t.number for t in cells[key]] == [number]        # finished cells were not trained again
     assert all(trials[-1].state == TrialState.COMPLETE for trials in cells.values()) and len(cells) == 8
-    assert per_seed(tmp_path, "k") == per_seed(ref_path, "ref")
+    assert per_seed(url_of(tmp_path), "k") == per_seed(url_of(ref_path), "ref")
 
 
 def test_two_resumes_at_once_never_train_a_cell_twice(tmp_path):
-    sweeps.run(**sweep_args(tmp_path, "c", seeds="0-2"), create_only=True)
+    sweep_engine.run(**sweep_args(tmp_path, "c", seeds="0-2"), create_only=True)
     first, second = cli(tmp_path, "resume", "c", "--no-progress"), cli(tmp_path, "resume", "c", "--no-progress")
     for process in (first, second):
         _, err = process.communicate(timeout=300)
         assert process.returncode == 0, err
-    cells = trials_per_cell(tmp_path, "c")
+    cells = trials_per_cell(url_of(tmp_path), "c")
     assert len(cells) == 6
     assert all(len(trials) == 1 and trials[0].state == TrialState.COMPLETE for trials in cells.values())
 
 
 def test_a_failing_cell_is_recorded_and_does_not_stop_the_sweep(tmp_path, monkeypatch):
-    from hpo.studies import sweep_problem
+    from hpo.sweeps import cell as cell_module
 
-    real = sweep_problem.CellObjective._train_and_score
+    real = cell_module.CellObjective._train_and_score
 
     def flaky(self, trial, cell, final):
-        if cell["seed"] == 1 and cell["method"] == "ddpg":
+        if cell.seed == 1 and cell.method == "ddpg":
             raise RuntimeError("disk on fire")
         return real(self, trial, cell, final)
 
-    monkeypatch.setattr(sweep_problem.CellObjective, "_train_and_score", flaky)
+    monkeypatch.setattr(cell_module.CellObjective, "_train_and_score", flaky)
     args = sweep_args(tmp_path, "f", seeds="0-1")
     args["workers"] = 1
     # run the cells in this process so the monkeypatch applies
-    sweeps.run(**args, create_only=True)
-    study, definition = studies.open_study(url_of(tmp_path), "f")
-    from hpo import workers
-    workers.run_trials(workers.Worker(0, 0), study, definition.problem.objective(definition), budget=definition.trials,
+    sweep_engine.run(**args, create_only=True)
+    study, definition = study_store.open_study(url_of(tmp_path), "f")
+    from hpo.execution import pool, workers
+    workers.run_trials(pool.Worker(0), study, definition.problem.objective(definition), budget=definition.trials,
                        policy=definition.lease, trial_seed=definition.trial_seed, queued_only=True,
-                       signals=workers.StopSignals())
-    status = sweeps.status("f", storage_url=url_of(tmp_path))
+                       signals=pool.StopSignals())
+    status = sweep_results.status("f", storage_url=url_of(tmp_path))
     assert status.counts == {"sec-ddpg": {"done": 2, "running": 0, "failed": 0, "pending": 0},
                              "ddpg": {"done": 1, "running": 0, "failed": 1, "pending": 0}}
     failed = [r for r in status.runs if r["state"] == "failed"]
     assert failed[0]["seed"] == 1 and "RuntimeError: disk on fire" in failed[0]["error"]
     assert "failed: ddpg seed 1" in status.text()
     # resume retries it (without the fault now)
-    monkeypatch.setattr(sweep_problem.CellObjective, "_train_and_score", real)
-    assert sweeps.resume("f", storage_url=url_of(tmp_path), progress=False).counts["ddpg"]["done"] == 2
+    monkeypatch.setattr(cell_module.CellObjective, "_train_and_score", real)
+    assert sweep_engine.resume("f", storage_url=url_of(tmp_path), progress=False).counts["ddpg"]["done"] == 2
 
 
 def test_a_sweep_from_a_study_refuses_its_tuning_seeds(tmp_path, capsys):
@@ -171,14 +131,14 @@ def test_a_sweep_from_a_study_refuses_its_tuning_seeds(tmp_path, capsys):
                   "seed": 5, "search": ["learning_rate", "gamma"], "fixed": TINY,
                   "objective": {"options": {"episodes": 1, "episode_steps": 100}, "seed_pool": "5-9"}}
     (tmp_path / "s.yaml").write_text(yaml.safe_dump(definition))
-    studies.launch(tmp_path / "s.yaml", name="tuned", storage_url=url_of(tmp_path))
+    study_engine.launch(tmp_path / "s.yaml", name="tuned", storage_url=url_of(tmp_path))
     # the whole pool is refused, not only the seeds the 2 trials happened to draw from it
     drawn = {s for t in storage.load_study(storage.open_storage(url_of(tmp_path)), "tuned").trials
              for s in t.user_attrs["seeds"]}
     assert drawn <= {5, 6, 7, 8, 9}
     undrawn = min({5, 6, 7, 8, 9} - drawn)
     with pytest.raises(InputError, match=f"seed {undrawn} was a tuning seed of study:tuned"):
-        sweeps.run(config="study:tuned", seeds=str(undrawn), name="z", test_cases=["steady-state"],
+        sweep_engine.run(source="study:tuned", seeds=str(undrawn), name="z", test_cases=["steady-state"],
                    storage_url=url_of(tmp_path), root=tmp_path / "z", progress=False)
     argv = ["sweep", "run", "--config", "study:tuned#2", "--seeds", "0-5", "--name", "x", "--testcases",
             "steady-state", "--storage", url_of(tmp_path), "--root", str(tmp_path / "x")]
@@ -187,7 +147,7 @@ def test_a_sweep_from_a_study_refuses_its_tuning_seeds(tmp_path, capsys):
     assert err.count("\n") == 1 and "seed 5 was a tuning seed of study:tuned" in err
     assert not storage.study_exists(url_of(tmp_path), "x") and not (tmp_path / "x").exists()
     # fresh seeds: the 2 best configurations re-trained, each with its tuning score in status
-    result = sweeps.run(config="study:tuned#2", seeds="100", name="y", test_cases=["steady-state"],
+    result = sweep_engine.run(source="study:tuned#2", seeds="100", name="y", test_cases=["steady-state"],
                         storage_url=url_of(tmp_path), root=tmp_path / "y", progress=False)
     assert [c["tuning_value"] is not None and "sec-ddpg" in c["test_median"] for c in result.configs] == [True, True]
     assert "tuning score" in result.text()

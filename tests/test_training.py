@@ -1,8 +1,6 @@
 """Agents and training: reproducibility, exact resume, save/load/evaluate, the paper's network
 details, the learning-rate schedule, divergence and the `train` CLI. Tiny networks, ~1-2k steps."""
 import json
-import subprocess
-import sys
 import threading
 
 import numpy as np
@@ -12,11 +10,14 @@ import torch
 
 from envs.errors import InputError
 from envs.registry import get_test_case
-from hpo import agents, schema
-from hpo.cli import main
-from hpo.evaluation import evaluate_agent, evaluate_model, load_agent
-from hpo.runs import read_run_record
-from hpo.training import TrainingDiverged, train
+from hpo.agents import build, schema
+from hpo.agents.callbacks import TrainingDiverged
+from hpo.agents.evaluation import evaluate_agent, evaluate_model, load_agent
+from hpo.agents.rundir import read_run_record
+from hpo.agents.training import train
+from hpo.cli.main import main
+
+from helpers import run_cli
 
 pytestmark = pytest.mark.slow
 
@@ -139,13 +140,13 @@ def test_leaky_relu_slopes_and_actor_init_scaling_survive_save_load(tmp_path):
         return tiny_spec(steps=1000, actor_weight_scale=weight_scale, actor_bias_scale=bias_scale,
                          actor_slope=0.3, critic_slope=0.01)
 
-    def build(weight_scale, bias_scale):
+    def model(weight_scale, bias_scale):
         config = spec(weight_scale, bias_scale).config
-        env = agents.make_training_env("grid", config, "sec-ddpg", total_steps=1000)
-        return agents.build_model(config, env, algo="ddpg", seed=7, total_steps=1000)
+        env = build.make_training_env("grid", config, "sec-ddpg", total_steps=1000)
+        return build.build_model(config, env, algo="ddpg", seed=7, total_steps=1000)
 
     # same seed, so the same default init: only the scaling differs (0.2 = the top of both ranges)
-    reference, scaled = build(0.2, 0.2), build(1e-3, 0.1)
+    reference, scaled = model(0.2, 0.2), model(1e-3, 0.1)
     for (name, w0), w in zip(reference.policy.actor.named_parameters(), scaled.policy.actor.parameters()):
         factor = 0.1 / 0.2 if name.endswith("bias") else 1e-3 / 0.2
         torch.testing.assert_close(w, w0 * factor, rtol=1e-6, atol=0)
@@ -155,7 +156,7 @@ def test_leaky_relu_slopes_and_actor_init_scaling_survive_save_load(tmp_path):
         assert torch.equal(a, b)
     scaled.save(tmp_path / "m.zip")
     # a different init (seed), so equal weights below were read from the file
-    loaded = agents.load_model(tmp_path / "m.zip", spec(1e-3, 0.1), seed=8)
+    loaded = build.load_model(tmp_path / "m.zip", spec(1e-3, 0.1), seed=8)
 
     def slopes(module):
         return {m.negative_slope for m in module.modules() if isinstance(m, torch.nn.LeakyReLU)}
@@ -167,7 +168,7 @@ def test_leaky_relu_slopes_and_actor_init_scaling_survive_save_load(tmp_path):
 
 
 def test_learning_rate_schedule_hand_computed():
-    schedule = agents.LearningRateSchedule(initial=1e-3, final=1e-4, decay_start=0.2, decay_end=0.6)
+    schedule = build.LearningRateSchedule(initial=1e-3, final=1e-4, decay_start=0.2, decay_end=0.6)
     assert schedule.at_fraction(0.0) == schedule.at_fraction(0.2) == 1e-3
     assert schedule.at_fraction(0.4) == pytest.approx(5.5e-4)       # halfway: (1e-3 + 1e-4) / 2
     assert schedule.at_fraction(0.5) == pytest.approx(3.25e-4)      # 1e-3 - 0.75 * 9e-4
@@ -192,7 +193,8 @@ def test_td3_and_sac_train_and_reload(tmp_path, algo):
     result = train(tiny_spec(algo=algo, steps=400), seed=0, out_dir=tmp_path, progress=False)
     assert len(result.curve) == 2
     record = read_run_record(tmp_path)
-    assert evaluate_agent(tmp_path, hpo_case()).mean_reward == evaluate_model(result.model, record, hpo_case()).mean_reward
+    stored = evaluate_model(result.model, record, hpo_case()).mean_reward
+    assert evaluate_agent(tmp_path, hpo_case()).mean_reward == stored
 
 
 @pytest.mark.parametrize("network, message", [
@@ -207,10 +209,6 @@ def test_divergence_raises_a_clear_error(network, message):
 
     with pytest.raises(TrainingDiverged, match=message):
         tiny_train(steps=600, eval_callback=poison, eval_every=300)
-
-
-def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "hpo.cli", *args], capture_output=True, text=True)
 
 
 def test_cli_train_then_evaluate_the_agent(tmp_path, capsys):
@@ -231,7 +229,8 @@ def test_cli_train_then_evaluate_the_agent(tmp_path, capsys):
 @pytest.mark.parametrize("args, message", [
     (["--set", "learning_rat=1e-3"], "unknown hyperparameter 'learning_rat'"),
     (["--set", "learning_rate=1"], "learning_rate = '1' is out of range [1e-06, 0.05] log"),
-    (["--method", "ddpg", "--set", "penalty_p=1"], "penalty_p is a SEC hyperparameter; it does not exist for method ddpg"),
+    (["--method", "ddpg", "--set", "penalty_p=1"],
+     "penalty_p is a SEC hyperparameter; it does not exist for method ddpg"),
     (["--config", "/does/not/exist.yaml"], "/does/not/exist.yaml: no such file"),
     (["--steps", "0"], "steps = 0 must be an integer >= 1"),
     (["--seed", "4294967296"], "--seed = 4294967296 must be an integer in [0, 4294967295]"),

@@ -8,7 +8,7 @@ from envs.errors import InputError
 
 class DriveBenchmark(Benchmark):
     name = "drive"
-    description = "PMSM at constant speed on gym-electric-motor, dq current control"
+    description = "PMSM at constant speed, dq current control (exact plant; gym-electric-motor on request)"
     tracked_signals = (Signal("i_d", "i_ref_d", "A"), Signal("i_q", "i_ref_q", "A"))
     test_cases = {
         "steady-state": "envs.drive.cases:steady_state",
@@ -19,6 +19,7 @@ class DriveBenchmark(Benchmark):
 
     def make_plant_env(self, *, episode_steps: int, reward_gamma: float = 0.0, training: bool = True,
                        **plant_kwargs):
+        """`DriveEnv`; `plant_kwargs` are its own, e.g. plant="gem" (default: the vector plant)."""
         from envs.drive.env import DriveEnv
         return DriveEnv(episode_steps=episode_steps, reward_gamma=reward_gamma, random_references=training,
                         **plant_kwargs)

@@ -1,9 +1,11 @@
-"""The drive benchmark's test cases (SPEC sections 3 and 5); the reference set is fixed data.
+"""The drive benchmark's test cases; the reference set is fixed data.
 
 The three test cases run the paper's 10 000-step test: 20 references from a state-space-coverage
 design (DESSCA), 500 steps each, one continuous episode from zero. Every step is scored against
 the reference active during that step. The HPO objective set ("hpo") is separate from them: seeded
 episodes with one random training-distribution reference each, so studies do not tune on the test.
+Each test case takes a `plant` option: vector (the default, the exact plant) or gem (the reference
+simulator); the PI's metrics agree to ~1e-9 between them (envs.drive.plant).
 """
 from __future__ import annotations
 
@@ -16,7 +18,8 @@ import numpy as np
 import pandas as pd
 
 from envs.data import package_data
-from envs.drive.env import DriveEnv, check_references
+from envs.drive.env import DEFAULT_PLANT, DriveEnv, check_plant
+from envs.drive.plant import check_references
 from envs.errors import InputError
 from envs.testcases import MAX_EPISODES, MAX_STEPS, BlockMetric, TestCase, check_count
 
@@ -28,7 +31,7 @@ BLOCK_STEPS, STEADY_STATE_SKIP_STEPS = 500, 200
 TEST_REFERENCES = 20         # the paper's test uses the first 20 of the authors' 50 DESSCA references
 DESSCA_SEED = 30_002
 
-# Our reference-change windows (the paper's are unknown; SPEC section 5): 20 steps before to 180
+# Our reference-change windows (the paper's windows are unknown): 20 steps before to 180
 # after a change, i.e. the transient the steady-state metric skips. The largest, the median and
 # the smallest of the 19 changes by the length of the reference jump.
 REFERENCE_CHANGE_WINDOWS = {
@@ -103,42 +106,45 @@ def pyswarms_logging_contained() -> Iterator[None]:
             report.unlink(missing_ok=True)
 
 
-def reference_test_env(references: np.ndarray) -> DriveEnv:
-    """One episode over `references` (each held BLOCK_STEPS) from zero.
+def reference_test_env(references: np.ndarray, plant: str = DEFAULT_PLANT) -> DriveEnv:
+    """One episode over `references` (each held BLOCK_STEPS) from zero, on `plant` (vector or gem).
 
     Observations are float64 here: the float32 rounding of the measurement alone would cost a
     controller ~1e-4 on the steady-state metric (25x the PI's control error); agents see float32
     either way through their feature wrapper.
     """
     return DriveEnv(episode_steps=len(references) * BLOCK_STEPS, random_references=False, references=references,
-                    block_steps=BLOCK_STEPS, observation_dtype=np.float64)
+                    block_steps=BLOCK_STEPS, observation_dtype=np.float64, plant=check_plant(plant))
 
 
-def _test_case(name: str, description: str, **scoring) -> TestCase:
-    references = stored_references()
-    return TestCase(name, "drive", TRACKED_AXES, lambda: reference_test_env(references), [TEST_SEED],
-                    description=description, **scoring)
+def _test_case(name: str, description: str, plant: str, **scoring) -> TestCase:
+    references, plant = stored_references(), check_plant(plant)
+    return TestCase(name, "drive", TRACKED_AXES, lambda: reference_test_env(references, plant), [TEST_SEED],
+                    description=f"{description} ({plant} plant)", **scoring)
 
 
-def references_test() -> TestCase:
-    return _test_case("references", "20 DESSCA references x 500 steps, one episode from zero, every step scored")
+def references_test(plant: str = DEFAULT_PLANT) -> TestCase:
+    return _test_case("references", "20 DESSCA references x 500 steps, one episode from zero, every step scored",
+                      plant)
 
 
-def steady_state() -> TestCase:
+def steady_state(plant: str = DEFAULT_PLANT) -> TestCase:
     return _test_case("steady-state", "20 DESSCA references x 500 steps, one episode from zero, skip 200 per block",
-                      metric=BlockMetric(BLOCK_STEPS, STEADY_STATE_SKIP_STEPS))
+                      plant, metric=BlockMetric(BLOCK_STEPS, STEADY_STATE_SKIP_STEPS))
 
 
-def reference_changes() -> TestCase:
+def reference_changes(plant: str = DEFAULT_PLANT) -> TestCase:
     return _test_case("reference-changes", "the 20-reference episode with three reference-change windows",
-                      windows=REFERENCE_CHANGE_WINDOWS)
+                      plant, windows=REFERENCE_CHANGE_WINDOWS)
 
 
-def hpo_objective(episodes: int = 20, episode_steps: int = 1000) -> TestCase:
+def hpo_objective(episodes: int = 20, episode_steps: int = 1000, plant: str = DEFAULT_PLANT) -> TestCase:
     episodes = check_count("episodes", episodes, 1, MAX_EPISODES)
     episode_steps = check_count("episode_steps", episode_steps, 1, MAX_STEPS)
+    plant = check_plant(plant)
     return TestCase("hpo", "drive", TRACKED_AXES,
-                    lambda: DriveEnv(episode_steps=episode_steps, random_references=True, observation_dtype=np.float64),
+                    lambda: DriveEnv(episode_steps=episode_steps, random_references=True, observation_dtype=np.float64,
+                                     plant=plant),
                     [HPO_SEED + j for j in range(episodes)],
                     description=f"{episodes} episodes x {episode_steps} steps, one random reference each "
-                                "(i*_sd ~ U(-1, 0), i*_sq ~ U(-1, 1)), from zero")
+                                f"(i*_sd ~ U(-1, 0), i*_sq ~ U(-1, 1)), from zero ({plant} plant)")

@@ -1,9 +1,9 @@
-"""Drive PI baseline: dq current PI by the symmetrical optimum with back-EMF decoupling (SPEC section 3).
+"""Drive PI baseline: dq current PI by the symmetrical optimum with back-EMF decoupling.
 
 gym-electric-motor 3.0.3 ships a controller package (gem_controllers) whose PI current stage
 designs the same gains (Kp = L / (a tau), Ki = Kp / (a^2 tau), a = 4) plus an EMF feedforward,
 but it does not run here: it fails to import without the separate control_block_diagram package,
-and SPEC notes it only runs on the dq-action env after patches. These few lines replace it.
+and it only runs on the dq-action env after patches. These few lines replace it.
 """
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from envs.drive.env import DriveParams
+from envs.drive.plant import DriveParams
 from envs.pi import PIAxes
 
 

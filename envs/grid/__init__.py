@@ -1,1 +1,1 @@
-"""Grid benchmark: inverter-fed LC filter with a stochastic resistive load (SPEC section 2)."""
+"""Grid benchmark: inverter-fed LC filter with a stochastic resistive load (docs/benchmarks.md, grid)."""

@@ -1,13 +1,13 @@
-"""The grid benchmark's test cases (SPEC section 5); seeds are fixed here once for everyone."""
+"""The grid benchmark's test cases (docs/evaluation.md); seeds are fixed here once for everyone."""
 from __future__ import annotations
 
 import numpy as np
 import pandas as pd
 
 from envs.data import package_data
+from envs.errors import InputError
 from envs.grid.env import GridEnv
 from envs.grid.load import LoadProcess, ProfileLoad, read_load_profile
-from envs.errors import InputError
 from envs.testcases import MAX_EPISODES, MAX_STEPS, BlockMetric, TestCase, check_count
 
 TRACKED_AXES = ("v_d", "v_q", "v_0")
@@ -19,7 +19,7 @@ HPO_SEED = 20_100          # episode j of the HPO objective set uses HPO_SEED + 
 STEADY_STATE_BLOCK_STEPS, STEADY_STATE_SKIP_STEPS = 500, 100
 
 # Our load-step windows on the 1 s profile: 50 steps before to 450 after the change (the
-# paper's windows are unknown; SPEC section 5). Named by the change they contain.
+# paper's windows are unknown; docs/evaluation.md). Named by the change they contain.
 LOAD_STEP_WINDOWS = {
     "step_200_to_14_ohm": (8002 - 50, 8002 + 450),
     "step_50_to_14_ohm": (6002 - 50, 6002 + 450),
@@ -61,9 +61,11 @@ def validation(steps: int = 100_000) -> TestCase:
 def hpo_objective(episodes: int = 100, episode_steps: int = 1000) -> TestCase:
     episodes = check_count("episodes", episodes, 1, MAX_EPISODES)
     episode_steps = check_count("episode_steps", episode_steps, 1, MAX_STEPS)
-    return TestCase("hpo", "grid", TRACKED_AXES, lambda: GridEnv(episode_steps=episode_steps, random_initial_state=True),
+    return TestCase("hpo", "grid", TRACKED_AXES, lambda: GridEnv(episode_steps=episode_steps,
+                                                                 random_initial_state=True),
                     [HPO_SEED + j for j in range(episodes)],
-                    description=f"{episodes} episodes x {episode_steps} steps of the random load process, random initial state")
+                    description=f"{episodes} episodes x {episode_steps} steps of the random load process, "
+                                "random initial state")
 
 
 def user_profile(path: str, episode_steps: int | None = None) -> TestCase:

@@ -1,5 +1,10 @@
 """Grid benchmark env: the plant in the dq0 frame with dead time, measurement noise, load source,
-normalisation and the task reward (SPEC section 2). It follows the plant contract (envs.plant).
+normalisation and the task reward (docs/benchmarks.md, grid). It follows the plant contract (envs.plant).
+
+The frame changes, the measurement and the reward are pure functions over trailing axes
+(`rotate`, `modulation_abc`, `measure`, `voltage_tracking_reward`), shared with the batched env of
+envs.vector: `GridEnv` and `VectorGridEnv` only hold the state (plant, angle, pending action,
+random streams).
 """
 from __future__ import annotations
 
@@ -18,6 +23,36 @@ from envs.plant import check_action, clip_unit
 def voltage_tracking_reward(v_ref_dq0: np.ndarray, v_dq0: np.ndarray, v_lim: float, gamma: float) -> np.ndarray:
     """Mean root error r_v = -(1 - gamma)/3 sum_{d,q,0} sqrt(|v* - v| / v_lim), over the last axis."""
     return -(1.0 - gamma) / 3.0 * np.sqrt(np.abs(v_ref_dq0 - v_dq0) / v_lim).sum(axis=-1)
+
+
+def rotate(matrix: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """matrix @ x over the last axis of x (a frame change of one vector or of a batch of them)."""
+    return np.matmul(matrix, x[..., None])[..., 0]
+
+
+def modulation_abc(action_dq0: np.ndarray, inverse_park: np.ndarray) -> np.ndarray:
+    """The abc modulation of a dq0 action: back-transformed with the step's angle, clipped per phase."""
+    return clip_unit(rotate(inverse_park, action_dq0))
+
+
+def measure(v_abc: np.ndarray, i_abc: np.ndarray, noise_v: np.ndarray | None, park: np.ndarray,
+            v_ref_dq0: np.ndarray, p: GridParams) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """The observation and the physical signals at the step's angle (Park matrix `park`).
+
+    The measurement adds `noise_v` [V] to the abc voltages (None: no noise); the observation
+    (float32) is [i_dq0/i_lim, measured v_dq0/v_lim, v*_dq0/v_lim]; the rewards are the gamma = 0
+    task reward on the measured and on the true voltage (the evaluation metric).
+    """
+    v_abc_measured = v_abc if noise_v is None else v_abc + noise_v
+    # rows: measured v, true v, true i; one matrix product for the three transforms
+    signals_dq0 = np.stack([v_abc_measured, v_abc, i_abc], axis=-2) @ park.T
+    v_dq0_measured, v_dq0, i_dq0 = signals_dq0[..., 0, :], signals_dq0[..., 1, :], signals_dq0[..., 2, :]
+    v_ref = np.broadcast_to(v_ref_dq0, v_dq0.shape)
+    obs = np.concatenate([i_dq0 / p.i_lim, v_dq0_measured / p.v_lim, v_ref / p.v_lim], axis=-1).astype(np.float32)
+    rewards = voltage_tracking_reward(v_ref_dq0, signals_dq0[..., :2, :], p.v_lim, 0.0)
+    return obs, {"i_dq0": i_dq0, "v_dq0": v_dq0, "v_measured_dq0": v_dq0_measured, "v_ref_dq0": v_ref,
+                 "reward_task": rewards[..., 0], "reward_noise_free": rewards[..., 1],
+                 "tracking_error": v_ref_dq0 - v_dq0}
 
 
 class GridEnv(gym.Env):
@@ -89,11 +124,11 @@ class GridEnv(gym.Env):
 
     def saturate(self, u_dq0: np.ndarray) -> np.ndarray:
         """The dq0 action the plant really applies: per-phase clip in abc, seen back in dq0."""
-        return self._park @ clip_unit(self._inverse_park @ u_dq0)
+        return rotate(self._park, modulation_abc(u_dq0, self._inverse_park))
 
     def step(self, action: np.ndarray):
         action = check_action(action, self.action_space, "GridEnv")
-        m_abc = clip_unit(self._inverse_park @ action)
+        m_abc = modulation_abc(action, self._inverse_park)
         applied, self.pending_m_abc = self.pending_m_abc, m_abc
         r_load = self.load.next_ohm()
         self.plant.step(applied, r_load)
@@ -107,19 +142,8 @@ class GridEnv(gym.Env):
 
     def _measure(self) -> tuple[np.ndarray, dict]:
         """Noisy measurement, observation and the physical signals (info) at the current angle."""
-        p = self.params
-        v_abc_measured = self.plant.v_abc
-        if self.noise:
-            v_abc_measured = v_abc_measured + self._noise_rng.normal(0.0, p.noise_std_v, 3)
-        # rows: measured v, true v, true i; one matrix product for the three transforms
-        signals_dq0 = np.array([v_abc_measured, self.plant.v_abc, self.plant.i_abc]) @ self._park.T
-        v_dq0_measured, v_dq0, i_dq0 = signals_dq0
-        obs = np.concatenate([i_dq0 / p.i_lim, v_dq0_measured / p.v_lim, self.v_ref_dq0 / p.v_lim]).astype(np.float32)
-        # evaluation metrics use gamma = 0 (SPEC section 5); the env reward applies reward_gamma
-        measured_reward, true_reward = voltage_tracking_reward(self.v_ref_dq0, signals_dq0[:2], p.v_lim, 0.0)
-        info = {
-            "i_dq0": i_dq0, "v_dq0": v_dq0, "v_measured_dq0": v_dq0_measured, "v_ref_dq0": self.v_ref_dq0,
-            "reward_task": float(measured_reward), "reward_noise_free": float(true_reward),
-            "tracking_error": self.v_ref_dq0 - v_dq0,
-        }
+        noise = self._noise_rng.normal(0.0, self.params.noise_std_v, 3) if self.noise else None
+        obs, info = measure(self.plant.v_abc, self.plant.i_abc, noise, self._park, self.v_ref_dq0, self.params)
+        info["v_ref_dq0"] = self.v_ref_dq0
+        info["reward_task"], info["reward_noise_free"] = float(info["reward_task"]), float(info["reward_noise_free"])
         return obs, info

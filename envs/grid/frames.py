@@ -1,4 +1,4 @@
-"""Reference-frame transforms (SPEC section 2, "Phase bookkeeping").
+"""Reference-frame transforms (docs/benchmarks.md, grid, "Frames").
 
 One convention everywhere: amplitude-invariant Park transform with d aligned with phase a,
     d = 2/3 sum_k cos(th - 2 pi k/3) x_k

@@ -1,4 +1,4 @@
-"""Load resistance sources for the grid plant (SPEC section 2, "Stochastic load process").
+"""Load resistance sources for the grid plant (docs/benchmarks.md, grid, "Load process").
 
 A source yields the load resistance R_load [Ohm] for each coming plant step; it is balanced (one
 value for all three phases). `reset(rng)` starts a new episode, `next_ohm()` returns the value for
@@ -134,7 +134,8 @@ def read_load_profile(path: str | Path) -> np.ndarray:
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
         raise InputError(f"load profile {path}: not a readable CSV ({exc})") from None
     if list(frame.columns) != ["step", "r_load_ohm"]:
-        raise InputError(f"load profile {path}: expected columns 'step,r_load_ohm', got {','.join(map(str, frame.columns))}")
+        got = ','.join(map(str, frame.columns))
+        raise InputError(f"load profile {path}: expected columns 'step,r_load_ohm', got {got}")
     if len(frame) == 0:
         raise InputError(f"load profile {path}: no rows")
     steps = pd.to_numeric(frame["step"], errors="coerce")

@@ -1,4 +1,4 @@
-"""Grid PI baseline: cascade dq0 PI (SPEC section 6)."""
+"""Grid PI baseline: cascade dq0 PI (docs/benchmarks.md, grid baseline)."""
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -1,4 +1,4 @@
-"""Grid plant physics: inverter + LC filter + resistive load in the abc frame (SPEC section 2).
+"""Grid plant physics: inverter + LC filter + resistive load in the abc frame (docs/benchmarks.md, grid).
 
 `GridPlant` knows volts, amperes and modulation only; the RL-facing env is `envs.grid.env.GridEnv`.
 """

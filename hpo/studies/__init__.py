@@ -1,29 +1,15 @@
-"""Optuna studies behind `sec-hpo study`, split by job:
+"""Optuna studies behind `sec-hpo study`, one module per job (import the one you need; this
+package imports nothing):
 
-- `definition`: the study definition file (format in its docstring), fingerprint, provenance,
-  samplers and pruners;
-- `problems`: the kinds of study problem (`agent_problem`, `pi_problem`), which parse their part
-  of the definition, sign it, run trials, give the paper's parameters and write the best run file;
+- `specs`: the value objects of a definition (sampler, pruner, seed pool, objective, ...), a leaf;
+- `definition`: the study definition file and its parser (format: README, "Study definition files");
+- `problem`, `kinds`: what a kind of study problem offers the engine, and the kinds by method
+  (`agent_problem` with `agent_objective`, `pi_problem`, and the sweeps' `hpo.sweeps.problem`);
 - `objectives`: what a trial does with its seeds (per-seed metrics, aggregates, failures, pruning
   across seeds, the env steps spent), for every kind of problem;
+- `fingerprint`, `samplers`, `store`: a definition's fingerprint, its sampler and pruner, and a
+  study as stored (opened with its definition);
 - `engine`: launch, resume and serve (worker processes, leases, the budget);
 - `results`: status, the list of studies, the best trials, the trials table (export) and the
   best trial's run file.
 """
-from hpo.studies.definition import (StudyDefinition, describe_changes, fingerprint, fingerprint_parts,
-                                    load_definition, parse_definition)
-from hpo.studies.engine import launch, open_study, resume, serve
-from hpo.studies.problems import diverged
-from hpo.studies.results import (StudyStatus, StudySummary, best, export, list_studies, status, top_trials,
-                                 trials_frame, trials_text)
-
-
-def paper_params(definition: StudyDefinition) -> dict:
-    """The paper's best configuration (the authors' PI gains) as the study's trial params."""
-    return definition.problem.paper_params(definition)
-
-
-__all__ = ["StudyDefinition", "StudyStatus", "StudySummary", "best", "describe_changes", "diverged", "export",
-           "fingerprint", "fingerprint_parts", "launch", "list_studies", "load_definition", "open_study",
-           "paper_params", "parse_definition", "resume", "serve", "status", "top_trials", "trials_frame",
-           "trials_text"]

@@ -1,4 +1,4 @@
-"""A study definition (YAML under studies/search/), its fingerprint and provenance.
+"""A study definition (YAML under studies/search/): `StudyDefinition` and its parser.
 
 The file format is documented once, in README.md, section "Study definition files" (every key,
 its default and its allowed values; a test parses that example); `parse_definition` checks each.
@@ -18,138 +18,49 @@ aggregate and quantile. Directions follow: maximised for the rewards, minimised 
 failure_rate.
 
 What depends on the method (the keys it owns, its search space, how a trial runs) is the
-study's problem (hpo.studies.problems); this module holds what every study shares.
+study's problem (hpo.studies.problem, kinds in hpo.studies.kinds); this module holds what every
+study shares.
 """
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
-import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import optuna
-
 from envs.errors import InputError
-from hpo import lease, schema
-from hpo.studies import problems
+from hpo.agents import schema
+from hpo.common.yamlfile import read_yaml
+from hpo.execution import lease
+from hpo.studies import kinds
 from hpo.studies.parse import check_keys, count, mapping
-
-SAMPLERS = ("tpe", "random", "cmaes", "gp")
-PRUNER_OPTIONS = {"none": (), "median": ("startup_trials", "warmup_evaluations"),
-                  "successive_halving": ("min_evaluations", "reduction_factor"),
-                  "wilcoxon": ("p_threshold", "n_startup_steps")}
-PRUNER_AXES = {"none": None, "median": "training_steps", "successive_halving": "training_steps", "wilcoxon": "seeds"}
-METRICS = {"mean_reward": "maximize", "mean_reward_noise_free": "maximize", "rms_error": "minimize"}
-AGGREGATES = ("mean", "median", "iqm", "quantile", "median_failures", "failure_rate")
-FAILURE_AGGREGATES = ("median_failures", "failure_rate")
-MAX_SEED = schema.MAX_SEED    # numpy's seed range; trial seeds wrap around inside it
-MAX_POOL = 100_000           # seeds in a pool (sweeps check each of theirs against it)
-MAX_TRIALS = 10_000_000
-MAX_WORKERS = 4096
-# objective options every benchmark's test cases count with; checked here so that a bad count is
-# refused when the file is read, before the study exists
-
-
-@dataclass(frozen=True)
-class SamplerSpec:
-    name: str = "tpe"
-    startup_trials: int = 10        # random trials before the model-based sampler takes over
-
-
-@dataclass(frozen=True)
-class PrunerSpec:
-    name: str = "none"
-    startup_trials: int = 5         # median: trials that are never pruned
-    warmup_evaluations: int = 1     # median: evaluations of a trial before it can be pruned
-    min_evaluations: int = 1        # successive halving: evaluations of the first rung
-    reduction_factor: int = 3       # successive halving: 1/reduction_factor of the trials go on
-    p_threshold: float = 0.1        # wilcoxon: prune when the one-sided p-value is below it
-    n_startup_steps: int = 2        # wilcoxon: seeds of a trial before it can be pruned
-    axis: str | None = None         # what the pruner's steps count (PRUNER_AXES; set by the parser)
-
-
-@dataclass(frozen=True)
-class SeedPool:
-    """The tuning seeds low..high (inclusive)."""
-
-    low: int
-    high: int
-
-    @classmethod
-    def default(cls, study_seed: int) -> SeedPool:
-        # far above the small seeds people give sweeps (e.g. 100-131), so those stay test seeds
-        low = 1_000_000 + 1000 * (study_seed % 1_000_000)
-        return cls(low, low + 999)
-
-    @property
-    def size(self) -> int:
-        return self.high - self.low + 1
-
-    def text(self) -> str:
-        return f"{self.low}-{self.high}"
-
-    def draw(self, count: int, seed: int | None) -> list[int]:
-        """`count` distinct seeds of the pool: drawn with `seed`, or (None) its first ones."""
-        if seed is None:
-            return list(range(self.low, self.low + count))
-        picks = np.random.default_rng(seed).choice(self.size, size=count, replace=False)
-        return [self.low + int(k) for k in picks]
-
-
-@dataclass(frozen=True)
-class FailureSpec:
-    """A seed fails when its metric is worse than `threshold`, or than `baseline_factor` times the
-    baseline PI's metric on the same test-case run."""
-
-    baseline_factor: float | None = None
-    threshold: float | None = None
-
-
-@dataclass(frozen=True)
-class ObjectiveSpec:
-    test_case: str = "hpo"
-    options: dict[str, Any] = field(default_factory=dict)
-    seeds_per_trial: int = 1
-    seed_pool: SeedPool = SeedPool.default(0)   # the parser derives the default from the study's seed
-    metric: str = "mean_reward"
-    aggregate: str = "mean"
-    quantile: float = 0.25                 # aggregate quantile: the fraction of seeds worse than it
-    failure: FailureSpec | None = None
-    on_diverged: str = "prune"
-
-    @property
-    def direction(self) -> str:
-        return "minimize" if self.aggregate == "failure_rate" else METRICS[self.metric]
-
-
-# keys every entry of a multi-objective study shares: they decide the test-case runs of a trial
-TRIAL_KEYS = ("test_case", "options", "seeds_per_trial", "seed_pool", "failure", "on_diverged")
-
-
-@dataclass(frozen=True)
-class SelectSpec:
-    """Which Pareto trial of a multi-objective study counts as best: the best on `objective`, or
-    the largest weighted sum (`weights`, minimised objectives negated)."""
-
-    objective: int | None = 0
-    weights: tuple[float, ...] | None = None
-
-    def score(self, values: list[float], directions: tuple[str, ...]) -> float:
-        signed = [v if d == "maximize" else -v for v, d in zip(values, directions)]
-        if self.weights is None:
-            return signed[self.objective]
-        return float(sum(w * v for w, v in zip(self.weights, signed)))
+from hpo.studies.problem import Problem, check_benchmark, make_test_case
+from hpo.studies.specs import (
+    AGGREGATES,
+    FAILURE_AGGREGATES,
+    MAX_POOL,
+    MAX_SEED,
+    MAX_TRIALS,
+    MAX_WORKERS,
+    METRICS,
+    PRUNER_AXES,
+    PRUNER_OPTIONS,
+    SAMPLERS,
+    TRIAL_KEYS,
+    FailureSpec,
+    ObjectiveSpec,
+    PrunerSpec,
+    SamplerSpec,
+    SeedPool,
+    SelectSpec,
+)
 
 
 @dataclass(frozen=True)
 class StudyDefinition:
     benchmark: str
     method: str
-    problem: problems.Problem
+    problem: Problem
     trials: int = 100
     workers: int = 1
     seed: int = 0
@@ -196,14 +107,14 @@ class StudyDefinition:
         options = PRUNER_OPTIONS[self.pruner.name]
         data["pruner"] = {key: value for key, value in data["pruner"].items()
                           if key in ("name", "axis") or key in options}
-        entries = [_objective_dict(o) for o in self.objectives]
+        entries = [objective_dict(o) for o in self.objectives]
         data["objective"] = entries[0] if len(entries) == 1 else entries
         if self.select is not None:
             data["select"] = {key: value for key, value in dataclasses.asdict(self.select).items() if value is not None}
         return data
 
 
-def _objective_dict(objective: ObjectiveSpec) -> dict[str, Any]:
+def objective_dict(objective: ObjectiveSpec) -> dict[str, Any]:
     data = dataclasses.asdict(objective)
     data["seed_pool"] = objective.seed_pool.text()
     if objective.aggregate != "quantile":
@@ -220,8 +131,6 @@ COMMON_KEYS = ["benchmark", "method", "trials", "workers", "seed", "sampler", "p
 
 def load_definition(path: str | Path) -> StudyDefinition:
     """Read and validate a study definition file; InputError names the file and the field."""
-    from hpo.yamlfile import read_yaml
-
     path = Path(path)
     try:
         return parse_definition(read_yaml(path))
@@ -237,9 +146,9 @@ def parse_definition(data: Any) -> StudyDefinition:
     for key in ("benchmark", "method"):
         if key not in data:
             raise InputError(f"missing field {key!r}")
-    benchmark = problems.check_benchmark(data["benchmark"])
-    method = schema.check_choice("method", data["method"], problems.METHODS)
-    kind = problems.kind_of(method)
+    benchmark = check_benchmark(data["benchmark"])
+    method = schema.check_choice("method", data["method"], kinds.METHODS)
+    kind = kinds.kind_of(method)
     check_keys(data, COMMON_KEYS[:2] + kind.KEYS + COMMON_KEYS[2:])
     problem = kind.parse(data, benchmark, method)
     seed = count("seed", data.get("seed", StudyDefinition.seed), 0, MAX_SEED)
@@ -388,7 +297,7 @@ def _parse_objective(data: Any, benchmark: str, study_seed: int, name: str) -> O
     if aggregate in FAILURE_AGGREGATES and spec.failure is None:
         raise InputError(f"{name}.aggregate = {aggregate} needs {name}.failure ({{baseline_factor: 2.0}} or "
                          "{threshold: x}): when a seed counts as failed")
-    problems.make_test_case(benchmark, spec.test_case, spec.options)   # its name and options are checked here
+    make_test_case(benchmark, spec.test_case, spec.options)   # its name and options are checked here
     return spec
 
 
@@ -424,72 +333,3 @@ def _parse_lease(data: Any) -> lease.LeasePolicy:
     if policy.grace_s <= policy.heartbeat_s:
         raise InputError(f"lease.grace_s = {policy.grace_s} must exceed lease.heartbeat_s = {policy.heartbeat_s}")
     return policy
-
-
-# --- fingerprint and provenance -------------------------------------------------------------------
-
-def fingerprint_parts(definition: StudyDefinition) -> dict[str, Any]:
-    """What a trial's value depends on; sampler, pruner, budget, workers and lease may change."""
-    d = definition
-    return {"problem": {"benchmark": d.benchmark, "method": d.method, **d.problem.problem_signature()},
-            "search space": d.problem.search_signature(),
-            "fixed values": d.problem.fixed,
-            "objective": [_objective_dict(o) for o in d.objectives]}
-
-
-def fingerprint(definition: StudyDefinition) -> str:
-    text = json.dumps(fingerprint_parts(definition), sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-def describe_changes(before: dict[str, Any], after: dict[str, Any]) -> str:
-    """'search space (+gamma, -tau, voltage_ki [1, 500] -> [1, 2000])' and the like."""
-    changed = []
-    for part in after:
-        old, new = before.get(part, {}), after[part]
-        if old == new:
-            continue
-        if part == "search space":
-            details = [f"+{k}" for k in new if k not in old] + [f"-{k}" for k in old if k not in new]
-            details += [f"{k} {old[k]} -> {new[k]}" for k in new if k in old and old[k] != new[k]]
-            changed.append(f"search space ({', '.join(details)})")
-        else:
-            keys = sorted({k for k in {*old, *new} if old.get(k) != new.get(k)})
-            changed.append(f"{part} ({', '.join(keys)})")
-    return "; ".join(changed)
-
-
-def provenance() -> dict[str, Any]:
-    from hpo.runs import git_revision, package_versions
-    return {"versions": package_versions(), "git_revision": git_revision()}
-
-
-# --- samplers and pruners -----------------------------------------------------------------------------
-
-def make_sampler(spec: SamplerSpec, seed: int) -> optuna.samplers.BaseSampler:
-    if spec.name == "random":
-        return optuna.samplers.RandomSampler(seed=seed)
-    if spec.name == "cmaes":
-        return optuna.samplers.CmaEsSampler(seed=seed, n_startup_trials=spec.startup_trials)
-    if spec.name == "gp":
-        return optuna.samplers.GPSampler(seed=seed, n_startup_trials=spec.startup_trials)
-    # constant_liar: running trials count as bad guesses, so parallel workers spread out
-    return optuna.samplers.TPESampler(seed=seed, n_startup_trials=spec.startup_trials, multivariate=True,
-                                      constant_liar=True)
-
-
-def make_pruner(definition: StudyDefinition) -> optuna.pruners.BasePruner:
-    """The pruner over the trial's intermediate values: training steps (their unit:
-    `problem.report_every`) or, for wilcoxon, seed indices."""
-    spec, every = definition.pruner, definition.problem.report_every
-    if spec.name == "median":
-        return optuna.pruners.MedianPruner(n_startup_trials=spec.startup_trials,
-                                           n_warmup_steps=spec.warmup_evaluations * every)
-    if spec.name == "wilcoxon":
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-            return optuna.pruners.WilcoxonPruner(p_threshold=spec.p_threshold, n_startup_steps=spec.n_startup_steps)
-    if spec.name == "successive_halving":
-        return optuna.pruners.SuccessiveHalvingPruner(min_resource=spec.min_evaluations * every,
-                                                      reduction_factor=spec.reduction_factor)
-    return optuna.pruners.NopPruner()

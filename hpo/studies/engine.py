@@ -1,5 +1,5 @@
 """Launching and resuming studies: the study row and its stored definition, then worker
-processes that run trials to the budget (hpo.workers), with stale trials reaped (hpo.lease).
+processes that run trials to the budget (hpo.execution.workers), with stale trials reaped (hpo.execution.lease).
 
 The budget and worker count given on the command line (`--trials`, `--workers`) are part of the
 study: they are stored with it and a later `resume` keeps them unless given new ones. A value the
@@ -7,7 +7,6 @@ command line never set follows the definition file.
 """
 from __future__ import annotations
 
-import dataclasses
 import functools
 import itertools
 import logging
@@ -16,18 +15,19 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-import numpy as np
 import optuna
 
 from envs.errors import InputError
-from hpo import lease, storage
-from hpo import workers as worker_pool
-from hpo.studies.definition import (StudyDefinition, describe_changes, fingerprint, fingerprint_parts,
-                                    load_definition, make_pruner, make_sampler, parse_definition, provenance)
+from hpo.common.provenance import provenance
+from hpo.execution import lease, pool, storage, workers
+from hpo.execution.executors import get_executor
+from hpo.studies.definition import StudyDefinition, load_definition
+from hpo.studies.fingerprint import describe_changes, fingerprint, fingerprint_parts
+from hpo.studies.results import status
+from hpo.studies.store import OVERRIDES_ATTR, open_study, store_definition
 
 log = logging.getLogger(__name__)
 
-OVERRIDES_ATTR = "overrides"       # study user attr: {"trials": n, "workers": n} set on the command line
 WORKER_MEMORY_MB = 190             # resident size of one worker process (torch, SB3, the envs; issue 14)
 PROGRESS_POLL_S = 5.0              # how often the launching process counts finished trials
 PROGRESS_LINES = 10                # about this many progress lines per launch
@@ -41,7 +41,7 @@ class Progress:
     def __init__(self, study: optuna.Study, budget: int) -> None:
         self.study, self.budget = study, budget
         self.started, self.polled = time.monotonic(), 0.0
-        self.first = worker_pool.finished_count(study)
+        self.first = workers.finished_count(study)
         self.every = max(1, (budget - self.first) // PROGRESS_LINES)
         self.next = self.first + self.every
 
@@ -50,7 +50,7 @@ class Progress:
         if now - self.polled < PROGRESS_POLL_S:
             return
         self.polled = now
-        finished = worker_pool.finished_count(self.study)
+        finished = workers.finished_count(self.study)
         if finished < self.next or finished >= self.budget:
             return
         left_s = (now - self.started) / (finished - self.first) * (self.budget - finished)
@@ -68,7 +68,7 @@ def _duration(seconds: float) -> str:
 
 
 def _start_line(study: optuna.Study, definition: StudyDefinition) -> None:
-    finished = worker_pool.finished_count(study)
+    finished = workers.finished_count(study)
     log.info("study %s: %d trials to run (%d/%d finished) on %d worker process%s", study.study_name,
              max(0, definition.trials - finished), finished, definition.trials, definition.workers,
              "" if definition.workers == 1 else "es")
@@ -77,76 +77,48 @@ def _start_line(study: optuna.Study, definition: StudyDefinition) -> None:
         log.warning("study %s: %d workers on %d CPU cores; each worker is a process of about %d MB "
                     "(%.1f GB in all) and they share the cores", study.study_name, definition.workers, cores,
                     WORKER_MEMORY_MB, definition.workers * WORKER_MEMORY_MB / 1000)
-SEED_POOL_ATTR = "seed_pool"       # study user attr: {"low": a, "high": b}, the trials' seed pool
 
 
-def open_study(url: str, name: str, *, sampler_seed: int | None = None,
-               read_only: bool = False) -> tuple[optuna.Study, StudyDefinition]:
-    """The study, on a storage with its lease's heartbeat, and its stored definition."""
-    study = storage.load_study(storage.open_storage(url, read_only=read_only), name)
-    if "definition" not in study.user_attrs:
-        raise InputError(f"study {name!r} was not made by `sec-hpo study launch` (no stored definition)")
-    definition = parse_definition(study.user_attrs["definition"])
-    sampler = make_sampler(definition.sampler, sampler_seed) if sampler_seed is not None else None
-    opened = storage.open_storage(url, read_only=read_only, **definition.lease.storage_options())
-    return storage.load_study(opened, name, sampler=sampler, pruner=make_pruner(definition)), definition
-
-
-def store_definition(study: optuna.Study, definition: StudyDefinition, source: str | None,
-                      overrides: dict[str, int]) -> None:
-    study.set_user_attr("definition", definition.to_dict())
-    if not definition.problem.queued_only:
-        # the tuning seeds, where sweeps look for them (hpo.sweeps refuses them as test seeds)
-        study.set_user_attr(SEED_POOL_ATTR, dataclasses.asdict(definition.objective.seed_pool))
-    study.set_user_attr("fingerprint", fingerprint(definition))
-    study.set_user_attr("fingerprint_parts", fingerprint_parts(definition))
-    study.set_user_attr("source", source)
-    study.set_user_attr("provenance", provenance())
-    study.set_user_attr(OVERRIDES_ATTR, overrides)
-
-
-def _study_worker(url: str, name: str, worker: worker_pool.Worker) -> None:
-    """What each worker process runs: this study's trials with its own sampler seed."""
+def _study_worker(url: str, name: str, device: str, worker: pool.Worker) -> None:
+    """What each worker process runs: this study's trials (sampled per trial, hpo.studies.samplers), training on
+    the torch `device`."""
     import warnings
     warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-    study, definition = open_study(url, name, sampler_seed=worker.seed)
-    worker_pool.run_trials(worker, study, definition.problem.objective(definition), budget=definition.trials,
+    study, definition = open_study(url, name, sampler=True)
+    workers.run_trials(worker, study, definition.problem.objective(definition, device), budget=definition.trials,
                            policy=definition.lease, trial_seed=definition.trial_seed,
                            queued_only=definition.problem.queued_only)
 
 
 def run(url: str, name: str, *, executor: str = "local", scheduler: str | None = None,
-        on_tick: Callable[[], None] | None = None) -> None:
-    """Run the stored definition of study `name` to its budget in worker processes started by
-    `executor` (hpo.executors; `scheduler`: a dask scheduler's address); `on_tick()` is called about
-    once a second meanwhile (progress).
+        on_tick: Callable[[], None] | None = None, device: str = "cpu",
+        definition: StudyDefinition | None = None) -> None:
+    """Run the stored definition of study `name` (`definition`: the one the caller has just
+    stored) to its budget in worker processes started by `executor` (hpo.execution.executors;
+    `scheduler`: a dask scheduler's address), training on the torch `device`; `on_tick()` is
+    called about once a second meanwhile (progress).
 
     A pool ends short of the budget when a worker was killed after the others had stopped
     taking trials; its re-queued trial then gets a new pool, as long as pools make progress.
     """
-    from hpo.executors import get_executor
-
     start_workers = get_executor(executor, scheduler)
-    study, definition = open_study(url, name)
+    study, definition = open_study(url, name, definition=definition)
     queued_only = definition.problem.queued_only
     launch_number = int(study.user_attrs.get("launches", 0)) + 1
     study.set_user_attr("launches", launch_number)
-    study.set_user_attr(worker_pool.HALTED_ATTR, None)
+    study.set_user_attr(workers.HALTED_ATTR, None)
     lease.reap_stale(study, definition.lease)
     _start_line(study, definition)
     # a caller with its own progress report (sweeps) replaces the progress lines
     on_tick = on_tick or Progress(study, definition.trials)
     progress = -1
-    for pool_number in itertools.count():
-        finished = worker_pool.finished_count(study)
-        if finished == progress or not worker_pool.wants_work(study, definition.trials, queued_only=queued_only):
+    for _ in itertools.count():
+        finished = workers.finished_count(study)
+        if finished == progress or not workers.wants_work(study, definition.trials, queued_only=queued_only):
             return      # done, or the last pool finished nothing: what is left waits for `resume`
         progress = finished
-        # new sampler seeds per pool: a resumed random sampler must not replay its draws
-        seeds = [int(s) for s in np.random.SeedSequence([definition.seed, launch_number, pool_number])
-                 .generate_state(definition.workers) % 2 ** 31]
         try:
-            start_workers(functools.partial(_study_worker, url, name), seeds, on_tick=on_tick)
+            start_workers(functools.partial(_study_worker, url, name, device), definition.workers, on_tick=on_tick)
         finally:
             # every local worker has exited: their unfinished trials are stale now, not RUNNING
             lease.reap_stale(study, definition.lease)
@@ -158,11 +130,9 @@ def _given(trials: int | None, workers: int | None) -> dict[str, int]:
 
 def launch(path: str | Path, *, name: str | None = None, storage_url: str | None = None,
            trials: int | None = None, workers: int | None = None, enqueue_paper: bool = False,
-           executor: str = "local", scheduler: str | None = None, create_only: bool = False):
+           executor: str = "local", scheduler: str | None = None, create_only: bool = False, device: str = "cpu"):
     """Create the study of definition file `path` (name: the file's stem) and run it to its budget
     (`create_only`: only create it; worker commands or `resume` run it)."""
-    from hpo.studies.results import status
-
     overrides = _given(trials, workers)
     definition = load_definition(path).with_overrides(**overrides)
     if definition.problem.launch_hint:
@@ -171,20 +141,19 @@ def launch(path: str | Path, *, name: str | None = None, storage_url: str | None
     params = definition.problem.paper_params(definition) if enqueue_paper else None
     url = storage.resolve_url(storage_url)
     storage.check_writable(url)
-    from hpo.executors import get_executor
     get_executor(executor, scheduler)       # a bad --executor is refused before the study is made
     study = storage.create_study(storage.open_storage(url, create=True), name, definition.directions)
     store_definition(study, definition, str(Path(path).resolve()), overrides)
     if params is not None:
         study.enqueue_trial(params, user_attrs={"source": "paper"})
     if not create_only:
-        run(url, name, executor=executor, scheduler=scheduler)
+        run(url, name, executor=executor, scheduler=scheduler, device=device, definition=definition)
     return status(name, storage_url=url)
 
 
 def resume(name: str, *, storage_url: str | None = None, trials: int | None = None, workers: int | None = None,
            definition_path: str | Path | None = None, force: bool = False, executor: str = "local",
-           scheduler: str | None = None):
+           scheduler: str | None = None, device: str = "cpu"):
     """Continue a study: reap its stale trials, then run to its budget (`trials` changes it).
 
     The definition is re-read from `definition_path`, else from the file the study was launched
@@ -192,9 +161,6 @@ def resume(name: str, *, storage_url: str | None = None, trials: int | None = No
     command line stay unless given again. A definition whose fingerprint differs from the study's
     is refused unless `force` (then it is adopted).
     """
-    from hpo.studies.results import status
-
-    from hpo.executors import get_executor
     get_executor(executor, scheduler)
     url = storage.resolve_url(storage_url)
     study, stored = open_study(url, name)
@@ -211,23 +177,20 @@ def resume(name: str, *, storage_url: str | None = None, trials: int | None = No
         log.warning("study %s adopts the changed definition (%s)", name, changes)
     _warn_provenance(name, study.user_attrs.get("provenance", {}))
     store_definition(study, definition, source, overrides)
-    run(url, name, executor=executor, scheduler=scheduler)
+    run(url, name, executor=executor, scheduler=scheduler, device=device, definition=definition)
     return status(name, storage_url=url)
 
 
-def serve(url: str, name: str, *, index: int = 0) -> None:
+def serve(url: str, name: str, *, index: int = 0, device: str = "cpu") -> None:
     """Run trials of study `name` in this process until none are left (`study worker`, `sweep
     worker`: any node may start one at any time). SIGTERM/SIGINT end the running trial as failed
-    and re-queued, then raise hpo.workers.Interrupted."""
-    import secrets
-
+    and re-queued, then raise hpo.execution.pool.Interrupted."""
     open_study(url, name)       # refuses a missing study or one without a definition
-    signals = worker_pool.StopSignals.install()
-    seed = secrets.randbits(31)  # the sampler's: with workers coming and going a run is not replayable anyway
-    log.info("worker %d (sampler seed %d) on study %s", index, seed, name)
-    _study_worker(url, name, worker_pool.Worker(index, seed, signals=signals))
+    signals = pool.StopSignals.install()
+    log.info("worker %d on study %s", index, name)
+    _study_worker(url, name, device, pool.Worker(index, signals=signals))
     if signals.received:
-        raise worker_pool.Interrupted(signals.received)
+        raise pool.Interrupted(signals.received)
 
 
 def _warn_provenance(name: str, launched: dict[str, Any]) -> None:

@@ -4,7 +4,7 @@ budget spent, and aggregate the seeds into the trial's value(s) (definition docs
 
 User attrs a trial gets (lists in seed order, kept when the trial is pruned or fails midway):
 `seeds`, `seed_mean_reward`, `seed_mean_reward_noise_free`, `seed_rms_error`, `seed_failed` and
-`failure_rate` (with a failure rule), `train_steps` and `eval_steps` (env steps, hpo.workers adds
+`failure_rate` (with a failure rule), `train_steps` and `eval_steps` (env steps, hpo.execution.workers adds
 `cpu_s`).
 """
 from __future__ import annotations
@@ -19,8 +19,9 @@ import optuna
 import scipy.stats
 
 from envs.testcases import TestCase, TestResult
-from hpo.studies.definition import METRICS, ObjectiveSpec, StudyDefinition
-from hpo.studies.problems import diverged
+from hpo.studies.definition import StudyDefinition
+from hpo.studies.problem import diverged
+from hpo.studies.specs import METRICS, ObjectiveSpec
 
 SEED_METRICS = tuple(METRICS)       # what every seed stores, whatever the objective's metric
 PAPER_TRAIN_STEPS = 12_000 * 500_000    # the paper's HPO: over 12 000 configurations x 5e5 steps

@@ -4,7 +4,6 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-
 from envs.errors import InputError
 from envs.testcases import check_count as count  # noqa: F401  (the one count check, re-exported)
 

@@ -10,11 +10,11 @@ from typing import Any, ClassVar
 import optuna
 
 from envs.errors import InputError
-from hpo import schema
-from hpo.studies.parse import check_keys, flag, mapping
 from envs.testcases import TestResult
+from hpo.agents import schema
 from hpo.studies.objectives import Spend, reseeded, score_seeds
-from hpo.studies.problems import Problem, make_test_case
+from hpo.studies.parse import check_keys, flag, mapping
+from hpo.studies.problem import Problem, make_test_case
 
 
 @dataclass(frozen=True)
@@ -96,7 +96,7 @@ class PIProblem(Problem):
             raise InputError(f"pruner.name = {pruner.name}: method pi trains nothing, so it has no learning curve; "
                              "use wilcoxon (across seeds) or none")
 
-    def objective(self, definition) -> PIObjective:
+    def objective(self, definition, device: str = "cpu") -> PIObjective:
         return PIObjective(definition)
 
     def paper_params(self, definition) -> dict[str, Any]:

@@ -16,12 +16,13 @@ import yaml
 from optuna.trial import FrozenTrial, TrialState
 
 from envs.errors import InputError
-from hpo import atomic, lease, schema, storage
-from hpo import workers as worker_pool
-from hpo.studies.definition import SelectSpec, StudyDefinition
-from hpo.studies.definition import parse_definition
-from hpo.studies.engine import open_study
+from hpo.agents import schema
+from hpo.common import atomic
+from hpo.execution import lease, storage, workers
+from hpo.studies.definition import StudyDefinition, parse_definition
 from hpo.studies.objectives import PAPER_TRAIN_STEPS
+from hpo.studies.specs import SelectSpec
+from hpo.studies.store import open_study
 
 SPREAD_TRIALS = 3          # status: the best trials whose spread over seeds it shows
 
@@ -63,7 +64,8 @@ class StudyStatus:
         if self.halted:
             lines.append(f"  halted on a code error: {self.halted}")
         if self.best_number is not None:
-            params = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in self.best_params.items())
+            params = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                               for k, v in self.best_params.items())
             values = ", ".join(f"{v:.6g}" for v in self.best_values)
             lines.append(f"  best: trial {self.best_number}, value{'s' if len(self.best_values) > 1 else ''} "
                          f"{values} ({params})")
@@ -104,11 +106,12 @@ def status(name: str, *, storage_url: str | None = None) -> StudyStatus:
                             stale.get(t.number))
                for t in trials if t.state == TrialState.RUNNING]
     best = best_trial(study, definition)
-    spent = {key: float(sum(t.user_attrs.get(key, 0) for t in trials)) for key in ("train_steps", "eval_steps", "cpu_s")}
+    spent = {key: float(sum(t.user_attrs.get(key, 0) for t in trials))
+             for key in ("train_steps", "eval_steps", "cpu_s")}
     multi = len(definition.objectives) > 1
     return StudyStatus(name, url, definition.trials, state_counts(trials), best.number if best else None,
                        best.values[0] if best else None, dict(best.params) if best else {}, running,
-                       study.user_attrs.get(worker_pool.HALTED_ATTR),
+                       study.user_attrs.get(workers.HALTED_ATTR),
                        objectives=[f"{o.metric} {o.aggregate} ({o.direction})" for o in definition.objectives],
                        best_values=list(best.values) if best else [],
                        spread=[seed_spread(t, definition) for t in ranked_trials(study, definition)[:SPREAD_TRIALS]],
@@ -245,7 +248,8 @@ def list_studies(*, storage_url: str | None = None) -> list[StudySummary]:
 def export(name: str, *, fmt: str, out: str | Path | None = None, storage_url: str | None = None) -> Path:
     """Write the trials table (`trials_frame`) as csv or parquet; returns the file."""
     schema.check_choice("--format", fmt, ("csv", "parquet"))
-    out = atomic.check_output_file("--out", Path(out) if out is not None else Path(f"{storage.check_study_name(name)}_trials.{fmt}"))
+    default = Path(f"{storage.check_study_name(name)}_trials.{fmt}")
+    out = atomic.check_output_file("--out", Path(out) if out is not None else default)
     frame = trials_frame(name, storage_url=storage_url)
     with atomic.write_atomic(out, "--out") as tmp:
         if fmt == "csv":
@@ -256,7 +260,7 @@ def export(name: str, *, fmt: str, out: str | Path | None = None, storage_url: s
 
 
 def best(name: str, *, out: str | Path, storage_url: str | None = None) -> Path:
-    """Write the best trial's configuration: a run file (hpo.schema) for agents, which `sec-hpo
+    """Write the best trial's configuration: a run file (hpo.agents.schema) for agents, which `sec-hpo
     train --config` and sweeps read; for pi the gains under `config`."""
     out = atomic.check_output_file("--out", Path(out))
     study, definition = open_study(storage.resolve_url(storage_url), name, read_only=True)

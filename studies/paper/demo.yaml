@@ -1,5 +1,5 @@
 # `sec-hpo paper --scale demo`: the paper's pipeline at a tiny budget (minutes on 2 cores): PI
-# baselines, a sweep of SEC-DDPG and DDPG from one configuration, the report. Format: hpo/paper.py.
+# baselines, a sweep of SEC-DDPG and DDPG from one configuration, the report. Format: hpo/pipelines/paper.py.
 # Tiny networks and budgets: the numbers show the machinery, not the method.
 description: tiny networks, 1500 steps, 3 seeds per method
 workers: 2

@@ -1,7 +1,7 @@
 # `sec-hpo paper --scale paper`: the paper's budget, for a cluster (a PostgreSQL --storage and many
-# --workers): its configuration (SPEC section 4) at the 5e5 steps the authors' code ran, 550 seeds
-# per method as in the paper (~2.8 h per agent on one core with the 4 x 295 critic, SPEC section 8).
-# Format: hpo/paper.py.
+# --workers): its configuration (docs/hyperparameters.md) at the 5e5 steps the authors' code ran, 550 seeds
+# per method as in the paper (~2.8 h per agent on one core with the 4 x 295 critic, docs/evaluation.md, cost).
+# Format: hpo/pipelines/paper.py.
 description: the paper's configuration, 5e5 steps, 550 seeds per method
 workers: 16
 benchmarks:

@@ -1,5 +1,5 @@
-# Run file: one agent's configuration (format: hpo/schema.py) for `sec-hpo train --config studies/runs/authors_drive_ddpg.yaml` and seed sweeps.
-# What the authors' code effectively ran for plain DDPG on the drive (SPEC section 4): N = 5e5
+# Run file: one agent's configuration (format: hpo/agents/schema.py) for `sec-hpo train --config studies/runs/authors_drive_ddpg.yaml` and seed sweeps.
+# What the authors' code effectively ran for plain DDPG on the drive (docs/hyperparameters.md): N = 5e5
 # instead of 5e6 and the learning-rate decay ended at start + 0.324. Everything else is the
 # paper's best.
 benchmark: drive

@@ -1,4 +1,4 @@
-# Run file: one agent's configuration (format: hpo/schema.py) for `sec-hpo train --config studies/runs/tiny_grid_sec.yaml` and seed sweeps.
+# Run file: one agent's configuration (format: hpo/agents/schema.py) for `sec-hpo train --config studies/runs/tiny_grid_sec.yaml` and seed sweeps.
 # Tiny sec-ddpg on the grid for the demo pipeline (studies/paper/demo.yaml): 1 x 10 actor,
 # 1 x 16 critic, short training episodes, N = 1500; a sweep's ddpg keeps the fields it has.
 # It shows the machinery in minutes on 2 cores, not the method.

@@ -3,7 +3,7 @@
 # grid study's scale. The paper tuned on the grid only and reused the configuration on the
 # drive; this is the study it did not run. Cluster work: run it on PostgreSQL, e.g.
 #   sec-hpo study launch studies/search/drive_sec.yaml --storage postgresql://user@db/sec --workers 32
-# The objective is the drive's HPO set (20 seeded episodes of random references, SPEC section 3's
+# The objective is the drive's HPO set (20 seeded episodes of random references, docs/benchmarks.md, drive:
 # training distribution), not the 20-reference test episode, so the test stays a test.
 benchmark: drive
 method: sec-ddpg

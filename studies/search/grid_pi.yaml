@@ -1,6 +1,6 @@
 # Study definition: one Optuna HPO study (format: README, "Study definition files") for `sec-hpo study launch studies/search/grid_pi.yaml`.
-# The grid's cascade PI (SPEC section 6): tune its four gains on the HPO objective set (SPEC
-# section 5: 100 seeded episodes x 1000 steps of the random load process, random initial state).
+# The grid's cascade PI (docs/benchmarks.md, grid baseline): tune its four gains on the HPO objective set
+# (docs/evaluation.md: 100 seeded episodes x 1000 steps of the random load process, random initial state).
 # No training, so a trial costs one objective evaluation (about 7 s on one core).
 # The authors tuned these gains with safe Bayesian optimisation over 100 episodes and got
 # voltage Kp = 0, Ki = 182 A/(V s); current Kp = 0.0308 1/A, Ki = 13.3584 1/(A s)

@@ -1,7 +1,7 @@
 # Study definition: one Optuna HPO study (format: hpo/studies/definition.py's docstring) for
 # `sec-hpo study launch studies/search/grid_pi_noise_free.yaml --enqueue-paper`.
-# The grid's cascade PI (SPEC section 6) re-tuned on the NOISE-FREE objective: grid_pi.yaml tunes on
-# the measured reward, most of which is measurement noise (SPEC section 5), and its gains lost to
+# The grid's cascade PI (docs/benchmarks.md, grid baseline) re-tuned on the NOISE-FREE objective: grid_pi.yaml tunes on
+# the measured reward, most of which is measurement noise (docs/evaluation.md), and its gains lost to
 # the authors' on the noise-free metric. Same search space; the HPO test case (100 episodes x 1000
 # steps of the random load process, random initial state), re-seeded from the first seed of the
 # tuning pool (so the standard HPO, validation and steady-state seeds stay out of tuning).

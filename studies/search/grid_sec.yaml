@@ -1,7 +1,7 @@
 # Study definition: one Optuna HPO study (format: README, "Study definition files") for `sec-hpo study launch studies/search/grid_sec.yaml`.
 # The paper's search at its scale (section "DDPG Parameterization": more than 12 000 sampled
 # configurations, each validated on 100 000 steps of the random load process): SEC-DDPG on the
-# grid over the full hyperparameter table (hpo/schema.py). Cluster work (SPEC section 8: about
+# grid over the full hyperparameter table (hpo/agents/schema.py). Cluster work (docs/evaluation.md, cost: about
 # 2.8 h per trial on one core at the paper's best network sizes): run it on PostgreSQL, e.g.
 #   sec-hpo study launch studies/search/grid_sec.yaml --storage postgresql://user@db/sec --workers 32
 # on each node, or on SQLite on one multi-core machine.
@@ -17,7 +17,7 @@ search: all
 sampler: {name: tpe, startup_trials: 100}
 pruner: {name: median, startup_trials: 50, warmup_evaluations: 2}
 objective:
-  test_case: hpo            # SPEC section 5: 100 seeded episodes x 1000 steps, random initial state
+  test_case: hpo            # docs/evaluation.md: 100 seeded episodes x 1000 steps, random initial state
   options: {episodes: 100, episode_steps: 1000}
   seeds_per_trial: 1
   on_diverged: prune

@@ -1,0 +1,68 @@
+"""A test case's episodes run as one batch over the batched plant (hpo.agents.evaluation's metrics)."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from torch import nn
+
+from envs import vector
+from envs.errors import InputError
+from envs.testcases import TestCase, TestResult, control_metrics
+from hpo.agents import build, schema
+from hpo.agents.rundir import RunRecord
+from hpo.agents.schema import BATCHED_BENCHMARKS
+
+
+def evaluate_batched(model: OffPolicyAlgorithm, record_or_spec: RunRecord | schema.RunSpec,
+                     test_case: TestCase) -> TestResult:
+    """hpo.agents.evaluation.evaluate_model with the test case's episodes run as one batch (DDPG/TD3).
+
+    The episodes' plant envs come from the test case itself (make_env, one per episode seed) and
+    are stepped by VectorGridEnv under the agent's batched stack (SEC without penalties, the
+    trained xi); the metrics are those TestCase.run computes. The episodes of a test case have
+    one length (VectorGridEnv's lockstep).
+    """
+    spec = record_or_spec.spec if isinstance(record_or_spec, RunRecord) else record_or_spec
+    if test_case.benchmark not in BATCHED_BENCHMARKS:
+        raise InputError(f"batched evaluation runs benchmark {', '.join(BATCHED_BENCHMARKS)} only, "
+                         f"got {test_case.benchmark!r}")
+    seeds = [int(seed) for seed in test_case.episode_seeds]
+    plants = vector.VectorGridEnv([test_case.make_env() for _ in seeds])
+    venv = vector.wrap_for_agent(plants, past_measurements=spec.config["past_measurements"],
+                                 sec=build.sec_config(spec.config, spec.method, total_steps=0))
+    obs, _ = venv.reset(seed=seeds)
+    rewards, noise_free, errors = [], [], []
+    done = False
+    while not done:
+        obs, _, terminated, truncated, info = venv.step(policy_actions(model.policy, obs))
+        done = bool(terminated[0] or truncated[0])
+        rewards.append(info["reward_task"])
+        noise_free.append(info["reward_noise_free"])
+        errors.append(info["tracking_error"])
+    # (steps, episodes) -> (episodes, steps); errors (episodes, steps, axes)
+    rewards, noise_free, errors = np.array(rewards).T, np.array(noise_free).T, np.stack(errors, axis=1)
+    rms_error, offset = control_metrics(list(errors), test_case.metric, test_case.tracked_axes)
+    return TestResult(
+        test_case=test_case.name,
+        mean_reward=float(np.mean([test_case.metric(r) for r in rewards])),
+        mean_reward_noise_free=float(np.mean([test_case.metric(r) for r in noise_free])),
+        rms_error=rms_error,
+        offset=offset,
+        window_rewards={name: float(rewards[0][a:b].mean()) for name, (a, b) in test_case.windows.items()},
+        measurement_noise=bool(plants.has_measurement_noise),
+    )
+
+
+def policy_actions(policy: nn.Module, obs: np.ndarray) -> np.ndarray:
+    """AgentController's deterministic action for each row of obs (E, obs_dim), bit for bit.
+
+    The linear layers run row by row: for a batch torch picks another matmul kernel, whose
+    float32 rounding the closed loop would carry into the metrics (~1e-9 over the HPO set).
+    Activations are elementwise and run on the whole batch.
+    """
+    x = torch.as_tensor(obs, dtype=torch.float32)
+    with torch.no_grad():
+        for layer in policy.actor.mu:
+            x = torch.cat([layer(row) for row in x.split(1)]) if isinstance(layer, nn.Linear) else layer(x)
+    return policy.unscale_action(x.cpu().numpy())

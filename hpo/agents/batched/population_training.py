@@ -1,0 +1,185 @@
+"""The population's training loop (hpo.agents.batched.population holds its learner and replay):
+each member's own env stack, warm-up, noise and step counters, the population ticks and the
+update rounds of the members due (see that module's docstring)."""
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from hpo.agents import build, schema
+from hpo.agents.batched.learner import BatchedOUNoise
+from hpo.agents.batched.population import Member, PopulationReplayBuffer, PopulationTD3, linear_names
+from hpo.agents.batched.population_networks import (
+    padded_contraction,
+)
+from hpo.agents.batched.training import BatchedCurves, _check_finite, build_sb3_model, make_vector_training_env
+
+
+@dataclass
+class MemberRun:
+    """One member's loop state: SB3's learn for its spec and seed, stepped one env step at a time."""
+
+    member: Member
+    slot: int
+    template: nn.Module                      # its SB3 policy: action (un)scaling
+    venv: Any
+    warmup: Any
+    rng: np.random.RandomState
+    noise: BatchedOUNoise
+    schedule: build.LearningRateSchedule
+    curves: BatchedCurves
+    obs: np.ndarray
+    names: dict[str, list[str]]
+    learning_rate: float = 0.0
+    num_timesteps: int = 0
+    collected: int = 0
+    episodes: int = 0
+    started: bool = False
+    finished: bool = False
+    progress_remaining: float = 1.0
+    losses: dict[str, list[torch.Tensor]] = field(default_factory=lambda: {"critic": [], "actor": []})
+
+    @property
+    def config(self) -> dict[str, Any]:
+        return self.member.spec.config
+
+
+@dataclass
+class PopulationTraining:
+    members: list[MemberRun]
+    learner: PopulationTD3
+    buffer: PopulationReplayBuffer
+    ticks: int = 0
+    wall_s: float = 0.0
+
+    def policy_state_dict(self, k: int) -> dict[str, torch.Tensor]:
+        return self.learner.policy_state_dict(k, self.members[k].names)
+
+
+def _setup(members: Sequence[Member], device: str, start_time: float) -> PopulationTraining:
+    models, generators = [], []
+    for member in members:
+        schema.check_batched_supported(member.spec.benchmark, member.spec.algo)
+        models.append(build_sb3_model(member.spec, member.seed, "cpu"))
+        generators.append(torch.Generator().set_state(torch.get_rng_state()))
+    learner = PopulationTD3(models, [m.spec.config for m in members], device, generators)
+    runs = []
+    for slot, (member, model) in enumerate(zip(members, models)):
+        spec, config = member.spec, member.spec.config
+        venv = make_vector_training_env(spec, 1)
+        warmup = copy.deepcopy(venv.single_action_space)
+        warmup.seed(member.seed)
+        rng = np.random.RandomState(member.seed)
+        noise = BatchedOUNoise([rng], venv.single_action_space.shape[0], config["noise_stiffness"],
+                               config["noise_diffusion"], venv.unwrapped.ts_s)
+        names = {prefix: linear_names(model.policy, prefix) for prefix, _ in learner._roles}
+        run = MemberRun(member, slot, model.policy, venv, warmup, rng, noise, build.learning_rate_schedule(config),
+                        None, None, names, learning_rate=config["learning_rate"])
+        run.curves = BatchedCurves(1, build.sec_config(config, spec.method, spec.steps),
+                                   lambda run=run: run.learning_rate, lambda: time.perf_counter() - start_time)
+        runs.append(run)
+    capacities = [schema.buffer_samples(m.spec.config["buffer_size"], m.spec.steps) for m in members]
+    buffer = PopulationReplayBuffer(capacities, learner.obs_width, learner.action_width, device)
+    return PopulationTraining(runs, learner, buffer)
+
+
+def _padded_obs(training: PopulationTraining) -> torch.Tensor:
+    obs = torch.zeros((training.learner.num_members, training.learner.obs_width), dtype=torch.float32,
+                      device=training.learner.device)
+    for run in training.members:
+        if run.started and not run.finished:
+            obs[run.slot, :run.obs.shape[1]] = torch.as_tensor(run.obs[0])
+    return obs
+
+
+def _env_step(training: PopulationTraining, run: MemberRun, policy_action: np.ndarray) -> bool:
+    """fit_batched's env step for one member; True when its train_freq steps are collected."""
+    config, template = run.config, run.template
+    if run.num_timesteps < config["learning_starts"]:
+        unscaled = np.stack([run.warmup.sample()])
+    else:
+        unscaled = template.unscale_action(policy_action[None, :training.learner.action_dims[run.slot]])
+    scaled = np.clip(template.scale_action(unscaled) + run.noise(), -1, 1)
+    actions = template.unscale_action(scaled)
+    _check_finite(actions, "action", [run.member.seed], run.num_timesteps)
+    run.venv.set_training_step(run.num_timesteps)
+    new_obs, rewards, terminated, truncated, info = run.venv.step(actions)
+    _check_finite(rewards, "reward", [run.member.seed], run.num_timesteps)
+    run.num_timesteps += 1
+    rewards32 = rewards.astype(np.float32)
+    done = bool(truncated[0] or terminated[0])
+    run.curves.step(rewards32, info, done, run.num_timesteps)
+    training.buffer.add(run.slot, run.obs[0], scaled[0], new_obs[0], (terminated & ~truncated)[0], rewards32[0])
+    run.obs = new_obs
+    if done:
+        run.episodes += 1
+        run.obs, _ = run.venv.reset()
+        run.noise.reset()
+    run.progress_remaining = 1.0 - float(run.num_timesteps) / float(run.member.spec.steps)
+    run.collected += 1
+    if run.collected < config["train_freq"]:
+        return False
+    run.collected = 0
+    return True
+
+
+def _update_rounds(training: PopulationTraining, due: list[MemberRun]) -> None:
+    """The gradient steps of the members whose collection ended: train_freq each, in rounds
+    (round r updates the members with more than r steps due)."""
+    for run in due:
+        run.learning_rate = float(run.schedule(run.progress_remaining))
+        run.losses = {"critic": [], "actor": []}
+    for r in range(max(run.config["train_freq"] for run in due)):
+        updating = sorted((run for run in due if r < run.config["train_freq"]), key=lambda run: run.slot)
+        members = np.array([run.slot for run in updating])
+        rows = np.array([run.config["batch_size"] for run in updating])
+        indices = np.zeros((len(updating), padded_contraction(int(rows.max()))), dtype=np.int64)
+        for i, run in enumerate(updating):
+            indices[i, :rows[i]] = run.rng.randint(0, training.buffer.size(run.slot), size=rows[i])
+        critic_losses, actor_losses, actor_stepped = training.learner.update(
+            *training.buffer.get(members, indices), members=members, rows=rows,
+            learning_rates=np.array([run.learning_rate for run in updating]))
+        for i, run in enumerate(updating):
+            run.losses["critic"].append(critic_losses[i:i + 1])
+            if actor_stepped[i]:
+                run.losses["actor"].append(actor_losses[i:i + 1])
+    for run in due:
+        run.curves.log_losses(run.losses["critic"], run.losses["actor"])
+        values = torch.stack(run.losses["critic"] + run.losses["actor"], dim=1).cpu().numpy()
+        _check_finite(values, "loss", [run.member.seed], run.num_timesteps)
+
+
+def fit_population(members: Sequence[Member], device: str = "cpu") -> PopulationTraining:
+    """Train the members as one population until each has its budget (spec.steps env steps,
+    in whole train_freq collections as SB3 takes them). Member k sits in slot k."""
+    if not members:
+        raise ValueError("a population needs at least one member")
+    start_time = time.perf_counter()
+    training = _setup(members, device, start_time)
+    runs = training.members
+    while not all(run.finished for run in runs):
+        for run in runs:
+            if not run.started and training.ticks >= run.member.join_step:
+                run.started = True
+                run.obs, _ = run.venv.reset(seed=[run.member.seed])
+        running = [run for run in runs if run.started and not run.finished]
+        policy_actions = training.learner.act(_padded_obs(training)) if running else None
+        due = []
+        for run in running:
+            if _env_step(training, run, policy_actions[run.slot]):
+                if run.num_timesteps > run.config["learning_starts"]:
+                    due.append(run)
+        if due:
+            _update_rounds(training, due)
+        for run in running:
+            if run.collected == 0 and run.num_timesteps >= run.member.spec.steps:
+                run.finished = True
+        training.ticks += 1
+    training.wall_s = time.perf_counter() - start_time
+    return training

@@ -1,0 +1,193 @@
+"""What a sweep's worker runs per cell: train its agent into its run directory and score it on
+every test case of the sweep (hpo.sweeps.problem.SweepProblem.objective builds these).
+
+A cell never runs twice: the cells are enqueued once (hpo.sweeps.engine), a worker takes only
+queued trials, and a cell's finished run directory is complete or absent — training happens in
+`<dir>.partial`, which is renamed to `<dir>` only after `cell.json` (every metric) is written. A
+cell whose directory is complete (its process died after the rename, before the storage heard of
+it) is read back, not trained again. A cell that fails (divergence, a bug, bad data) records its
+error and fails alone; `sweep resume` re-queues it up to the lease's retry cap.
+
+With `engine: batched` a worker claims up to `batch_size` queued cells of one variant and method
+(hpo.execution.workers.claim_batch: each stays its own trial, with its own lease) and trains
+their seeds as one batch (hpo.agents.batched), each into its own `.partial` directory; then each
+cell is scored and stored as above. The cells of a diverged seed fail with the reason and the
+others are trained again without them, in the same trials (the engine couples no seeds: their
+results are the same). The engine has no checkpoints: a `.partial` directory left by a killed
+batch is trained anew. The engine and batch size are the sweep's settings, not part of its
+fingerprint: an agent does not depend on the engine that trained it beyond float32 round-off.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+import optuna
+
+from hpo.agents.batched import training as batched_training
+from hpo.agents.callbacks import TrainingDiverged
+from hpo.agents.evaluation import evaluate_model, load_agent
+from hpo.agents.rundir import RunDirectory
+from hpo.agents.training import train
+from hpo.common.provenance import git_revision
+from hpo.execution.workers import BatchObjective
+from hpo.studies.problem import make_test_case
+from hpo.sweeps.cells import Cell
+
+CELL_FILE = "cell.json"
+COMPLETE_MARKER = "COMPLETE"
+Outcome = dict[str, Any] | Exception       # a cell's stored result, or why it failed
+
+
+class CellObjective:
+    """Train one cell's agent into its run directory and score it on every test case of the sweep."""
+
+    def __init__(self, definition, device: str = "cpu"):
+        self.definition, self.problem, self.device = definition, definition.problem, device
+        self.test_cases = {name: make_test_case(definition.benchmark, name, {}) for name in self.problem.test_cases}
+
+    def __call__(self, trial: optuna.Trial) -> float:
+        cell = self.problem.cell(trial.user_attrs["cell"])
+        final = self.problem.run_dir(cell)
+        try:
+            outcome = read_cell(final) or self._train_and_score(trial, cell, final)
+        except Exception as exc:      # a failed cell fails alone (module docstring)
+            outcome = exc
+        return self._record(trial, outcome)
+
+    def _record(self, trial: optuna.Trial, outcome: Outcome) -> float:
+        """The cell's result (or why it failed) on its trial; the trial's value."""
+        if isinstance(outcome, Exception):
+            trial.set_user_attr("error", f"{type(outcome).__name__}: {str(outcome)[:500]}")
+            trial.set_user_attr("error_trace", "".join(traceback.format_exception(outcome, limit=8))[-2000:])
+            return math.nan
+        for key in ("metrics", "run_dir", "train_s", "eval_s", "steps_per_s", "git_revision"):
+            trial.set_user_attr(key, outcome[key])
+        return outcome["metrics"][self.problem.primary_test_case]["mean_reward"]
+
+    def _train_and_score(self, trial: optuna.Trial, cell: Cell, final: Path) -> dict[str, Any]:
+        partial = partial_dir(final)
+        partial.parent.mkdir(parents=True, exist_ok=True)
+        every = max(1, cell.spec.steps // 20)
+        start = time.perf_counter()
+        trained = train(cell.spec, seed=cell.seed, out_dir=partial, resume=True, progress=False,
+                        device=self.device, eval_every=every,
+                        eval_callback=lambda model, step: trial.set_user_attr("progress_steps", step))
+        return self._score_and_store(trained.model, cell, final, time.perf_counter() - start, trained.steps_per_s)
+
+    def _score_and_store(self, model, cell: Cell, final: Path, train_s: float, steps_per_s: float) -> dict[str, Any]:
+        """Score the cell's trained `model` on every test case, write cell.json and the COMPLETE
+        marker into its .partial directory and rename that to `final`."""
+        start = time.perf_counter()
+        metrics = {}
+        for name, case in self.test_cases.items():
+            result = evaluate_model(model, cell.spec, case)
+            if not math.isfinite(result.mean_reward):
+                raise FloatingPointError(f"{name}: non-finite mean reward {result.mean_reward}")
+            metrics[name] = result.summary()
+        result = {"cell": cell.attrs(), "metrics": metrics, "run_dir": str(final), "train_s": round(train_s, 3),
+                  "eval_s": round(time.perf_counter() - start, 3), "steps_per_s": steps_per_s,
+                  "git_revision": git_revision()}
+        partial = partial_dir(final)
+        (partial / CELL_FILE).write_text(json.dumps(result, indent=2) + "\n")
+        (partial / COMPLETE_MARKER).write_text("")
+        _fsync_dir(partial)
+        os.rename(partial, final)      # atomic: the directory is complete under its final name or absent
+        return result
+
+
+class BatchedCellObjective(CellObjective, BatchObjective):
+    """CellObjective for a batch of cells of one variant and method, their seeds trained as one
+    batch (module docstring). `train_s` and `steps_per_s` of a cell are its batch's."""
+
+    def __init__(self, definition, device: str = "cpu"):
+        super().__init__(definition, device)
+        self.batch_size = self.problem.batch_size
+
+    def group(self, trial: optuna.trial.FrozenTrial) -> tuple[str, str]:
+        attrs = trial.user_attrs["cell"]
+        return attrs["config"], attrs["method"]
+
+    def __call__(self, trials: list[optuna.Trial]) -> list[float]:
+        cells = [self.problem.cell(trial.user_attrs["cell"]) for trial in trials]
+        finals = [self.problem.run_dir(cell) for cell in cells]
+        outcomes: list[Outcome | None] = []
+        for final in finals:
+            try:
+                outcomes.append(read_cell(final))
+            except Exception as exc:
+                outcomes.append(exc)
+        todo = [i for i, outcome in enumerate(outcomes) if outcome is None]
+        if todo:
+            batch = self._train_batch([cells[i] for i in todo], [finals[i] for i in todo], [trials[i] for i in todo])
+            for i, outcome in zip(todo, batch):
+                outcomes[i] = outcome
+        return [self._record(trial, outcome) for trial, outcome in zip(trials, outcomes)]
+
+    def _train_batch(self, cells: list[Cell], finals: list[Path], trials: list[optuna.Trial]) -> list[Outcome]:
+        """Train the cells' seeds as one batch and score each; per cell its result or its error.
+        The batch's progress is each running cell's progress_steps (`sweep status`)."""
+        spec = cells[0].spec
+        partials = {cell.seed: partial_dir(final) for cell, final in zip(cells, finals)}
+
+        def train_seeds(seeds: list[int]) -> float:
+            for seed in seeds:
+                # what a killed batch or a diverged one left: the engine has no checkpoint to resume
+                shutil.rmtree(partials[seed], ignore_errors=True)
+                partials[seed].parent.mkdir(parents=True, exist_ok=True)
+            running = [trial for trial, cell in zip(trials, cells) if cell.seed in seeds]
+
+            def report(steps: int) -> None:
+                for trial in running:
+                    trial.set_user_attr("progress_steps", steps)
+
+            start = time.perf_counter()
+            batched_training.train_batched_into(spec, seeds, [partials[seed] for seed in seeds], progress=False,
+                                                device=self.device, on_progress=report)
+            return time.perf_counter() - start
+
+        try:
+            train_s, diverged = batched_training.train_dropping_diverged(train_seeds, [cell.seed for cell in cells])
+        except Exception as exc:      # the batch failed: each of its cells fails alone
+            return [exc] * len(cells)
+        outcomes: list[Outcome] = []
+        for cell, final in zip(cells, finals):
+            try:
+                if cell.seed in diverged:
+                    raise TrainingDiverged(diverged[cell.seed], seeds=[cell.seed])
+                model = load_agent(partials[cell.seed]).model
+                steps_per_s = RunDirectory(partials[cell.seed]).status()["steps_per_s"]
+                outcomes.append(self._score_and_store(model, cell, final, train_s, steps_per_s))
+            except Exception as exc:
+                outcomes.append(exc)
+        return outcomes
+
+
+def partial_dir(final: Path) -> Path:
+    """Where a cell trains before its directory is complete."""
+    return final.with_name(final.name + ".partial")
+
+
+def read_cell(run_dir: Path) -> dict[str, Any] | None:
+    """The stored result of a complete cell directory, None where there is none."""
+    if not (run_dir / COMPLETE_MARKER).is_file():
+        if run_dir.exists():        # a directory under the final name without the marker is not ours
+            shutil.rmtree(run_dir)
+        return None
+    return json.loads((run_dir / CELL_FILE).read_text())
+
+
+def _fsync_dir(path: Path) -> None:
+    for item in (*path.iterdir(), path):
+        if item.is_file() or item == path:
+            fd = os.open(item, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
