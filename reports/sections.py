@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from envs.errors import InputError
 from reports import boxplots, curves, page, tables
 from reports.best_agents import best_agent_figures
 from reports.figures import Missing
@@ -61,7 +62,7 @@ def learning_curves(view: SweepView, label: str, cells: pd.DataFrame, out_dir: P
     for cell in done.itertuples():
         try:
             by_method.setdefault(cell.method, []).append(RunDirectory(cell.run_dir).read_curve())
-        except OSError:
+        except (OSError, InputError):      # missing, a special file, or damaged: listed in the caption
             unreadable.append(f"{cell.method} seed {cell.seed}")
     by_method = {m: by_method[m] for m in view.methods if m in by_method}
     title = f"Learning curves, {view.benchmark.name}"

@@ -155,7 +155,7 @@ def test_two_sweep_workers_on_postgres_survive_kill_9_and_sigterm(reference, tmp
     os.kill(first.pid, signal.SIGKILL)
     os.kill(second.pid, signal.SIGTERM)
     _, err = second.communicate(timeout=120)
-    assert second.returncode == 130 and "failed and re-queued" in err, err
+    assert second.returncode == 143 and "failed and re-queued" in err, err   # 128 + SIGTERM, as a shell says
     first.communicate(timeout=30)
 
     sweep_engine.resume("p", storage_url=postgres_url, progress=False)

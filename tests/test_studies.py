@@ -182,7 +182,7 @@ def test_sigterm_fails_running_trials_and_requeues_them(tmp_path):
         time.sleep(0.2)
     launcher.send_signal(signal.SIGTERM)
     _, err = launcher.communicate(timeout=60)
-    assert launcher.returncode == 130
+    assert launcher.returncode == 143   # 128 + SIGTERM
     assert "study resume pi" in err
     trials = load(tmp_path, "pi").get_trials()
     assert not [t for t in trials if t.state == TrialState.RUNNING]

@@ -10,6 +10,7 @@ settings (policy delay, target smoothing, entropy coefficient) are SB3's default
 from __future__ import annotations
 
 import dataclasses
+import os
 import pickle
 import zipfile
 from dataclasses import dataclass
@@ -31,6 +32,7 @@ from envs.agent_env import make_agent_env
 from envs.errors import InputError
 from envs.wrappers import SecConfig
 from hpo.agents.schema import RunSpec, buffer_samples
+from hpo.common import files
 
 ALGO_CLASSES: dict[str, type[OffPolicyAlgorithm]] = {"ddpg": DDPG, "td3": TD3, "sac": SAC}
 OPTIMIZERS = {"Adam": torch.optim.Adam, "SGD": torch.optim.SGD, "RMSprop": torch.optim.RMSprop}
@@ -123,6 +125,34 @@ def make_training_env(benchmark: str, config: dict[str, Any], method: str, total
                           sec=sec_config(config, method, total_steps), reward_gamma=config["gamma"])
 
 
+def replay_bytes(spec: RunSpec, members: int = 1) -> int:
+    """Bytes the replay buffer(s) of `members` agents of `spec` take: per transition observation,
+    next observation, action, reward and done as float32 (SB3's layout, the batched engine's too)."""
+    env = make_training_env(spec.benchmark, spec.config, spec.method, spec.steps)
+    observation, action = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
+    env.close()
+    return members * buffer_samples(spec.config["buffer_size"], spec.steps) * (2 * observation + action + 2) * 4
+
+
+def physical_memory() -> int | None:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):      # not a POSIX system that says
+        return None
+
+
+def check_replay_memory(spec: RunSpec, members: int = 1) -> None:
+    """InputError, before anything is allocated or written, when the replay buffers would not fit
+    into this machine's memory (`train --steps 1e14` once asked numpy for 9 PiB)."""
+    need, have = replay_bytes(spec, members), physical_memory()
+    if have is not None and need > have:
+        capacity = buffer_samples(spec.config["buffer_size"], spec.steps)
+        times = f" x {members} agents" if members > 1 else ""
+        raise InputError(f"the replay buffer would take {need / 2**30:.1f} GiB ({capacity} transitions{times}), "
+                         f"more than this machine's {have / 2**30:.1f} GiB of memory; train fewer steps or set a "
+                         "smaller buffer_size")
+
+
 def learning_rate_schedule(config: dict[str, Any]) -> LearningRateSchedule:
     return LearningRateSchedule(config["learning_rate"], config["final_learning_rate"],
                                 config["lr_decay_start"], config["lr_decay_end"])
@@ -175,6 +205,7 @@ def load_model(path: str | Path, spec: RunSpec, *, seed: int = 0, device: str = 
     model is rebuilt from `spec` and only the weights are read (torch `weights_only`).
     InputError if the file is not such a model.
     """
+    files.check_regular(path, files.MODEL_MAX)
     env = make_training_env(spec.benchmark, spec.config, spec.method, spec.steps)
     model = build_model(spec.config, env, algo=spec.algo, seed=seed, total_steps=spec.steps, device=device)
     try:

@@ -28,6 +28,7 @@ from stable_baselines3.common.save_util import recursive_getattr
 
 from envs.errors import InputError
 from hpo.agents import build, envstate, schema
+from hpo.common import files
 
 # the replay buffer's arrays (SB3 ReplayBuffer), saved as npz instead of SB3's pickle
 BUFFER_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
@@ -112,17 +113,18 @@ class Checkpoint:
         model = build.build_model(spec.config, fresh_env(), algo=spec.algo, seed=seed, total_steps=spec.steps,
                                    device=device)
         try:
-            state = json.loads((ckpt / "state.json").read_text())
-            weights = torch.load(ckpt / "weights.pt", map_location=model.device, weights_only=True)
+            state = json.loads(files.read_bytes(ckpt / "state.json", files.JSON_MAX))
+            weights = torch.load(files.check_regular(ckpt / "weights.pt", files.MODEL_MAX), map_location=model.device,
+                                 weights_only=True)
             model.set_parameters(weights["parameters"], exact_match=True, device=model.device)
             for name, value in weights["variables"].items():
                 recursive_getattr(model, name).data.copy_(value)
             buffer = model.replay_buffer
-            with np.load(ckpt / "replay_buffer.npz") as stored:
+            with np.load(files.check_regular(ckpt / "replay_buffer.npz", files.ARRAYS_MAX)) as stored:
                 for name in BUFFER_ARRAYS:
                     getattr(buffer, name)[...] = _same_shape(stored[name], getattr(buffer, name), name)
                 buffer.pos, buffer.full = int(stored["pos"]), bool(stored["full"])
-            with np.load(ckpt / "arrays.npz") as stored:
+            with np.load(files.check_regular(ckpt / "arrays.npz", files.ARRAYS_MAX)) as stored:
                 arrays = {key: stored[key] for key in stored.files}
             counters = state["model"]
             model.num_timesteps, model._n_updates = int(counters["num_timesteps"]), int(counters["n_updates"])

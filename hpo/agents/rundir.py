@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, Any, Iterator
 
 from envs.errors import InputError
 from hpo.agents import schema
+from hpo.common import files
 from hpo.common.atomic import write_atomic
 from hpo.common.provenance import git_revision, package_versions
 
@@ -115,10 +116,10 @@ class RunRecord:
 
 def read_run_record(run_dir: str | Path) -> RunRecord:
     path = Path(run_dir) / "config.json"
-    if not path.is_file():
+    if not path.exists():
         raise FileNotFoundError(2, "no such file (not a training run directory)", str(path))
     try:
-        data = json.loads(path.read_bytes())
+        data = json.loads(files.read_bytes(path, files.JSON_MAX))
     except (json.JSONDecodeError, UnicodeDecodeError):
         raise InputError(f"{path}: not valid JSON (a damaged run record)") from None
     return RunRecord.from_json(data, str(path))
@@ -126,7 +127,7 @@ def read_run_record(run_dir: str | Path) -> RunRecord:
 
 def _read_json(path: Path) -> Any:
     try:
-        return json.loads(path.read_bytes())
+        return json.loads(files.read_bytes(path, files.JSON_MAX))
     except (json.JSONDecodeError, UnicodeDecodeError):
         raise InputError(f"{path}: not valid JSON (a damaged run directory)") from None
 
@@ -204,7 +205,7 @@ class RunDirectory:
     def status(self) -> dict[str, Any] | None:
         """status.json (None before the first checkpoint); InputError if it is damaged."""
         path = self.path / "status.json"
-        if not path.is_file():
+        if not path.exists():
             return None
         status = _read_json(path)
         if not (isinstance(status, dict) and isinstance(status.get("finished"), bool)
@@ -226,7 +227,17 @@ class RunDirectory:
 
     def read_curve(self) -> pd.DataFrame:
         import pandas as pd
-        return pd.read_csv(self.path / "curve.csv")
+        path = files.check_regular(self.path / "curve.csv", files.TABLE_MAX)
+        try:
+            curve = pd.read_csv(path)
+        except (ValueError, UnicodeDecodeError) as exc:     # pandas' ParserError is a ValueError
+            raise InputError(f"{path}: not a learning curve ({' '.join(str(exc).split())[:120]})") from None
+        missing = [c for c in ("step", "reward") if c not in curve.columns]
+        numeric = not missing and all(pd.api.types.is_numeric_dtype(curve[c]) for c in ("step", "reward"))
+        if missing or not numeric:
+            raise InputError(f"{path}: not a learning curve (no numeric {' and '.join(missing) or 'step and reward'} "
+                             "column)")
+        return curve
 
     def write_progress(self, curve: pd.DataFrame, status: dict[str, Any]) -> None:
         with write_atomic(self.path / "curve.csv", "--out") as tmp:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import re
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -38,6 +39,9 @@ ALL_ALGOS = frozenset(ALGOS)
 NOISE_ALGOS = frozenset({"ddpg", "td3"})
 
 PAPER_STEPS = 5_000_000      # the paper's N
+MAX_STEPS = 1_000_000_000    # training steps of one run at most (200 x the paper's)
+MAX_THREADS = 1024           # torch threads of one run at most
+MAX_BATCH = 4096             # seeds (or cells) trained as one batch at most
 MIN_BUFFER_SAMPLES = 20_000  # the table's lower bound of the replay buffer
 
 
@@ -82,11 +86,17 @@ class Field:
         return number
 
 
+_NUMBER_TEXT = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?", re.ASCII)
+
+
 def parse_number(name: str, value: Any) -> float:
     """A finite number from YAML or the CLI; InputError naming `name` otherwise."""
     # YAML 1.1 reads 1e-4 (no dot) as a string; accept any numeric string, reject bools
     if isinstance(value, bool):
         raise InputError(f"{name} = {value!r} must be a number")
+    if isinstance(value, str) and not _NUMBER_TEXT.fullmatch(value.strip()):
+        # float() also reads '３２', '1_0', 'nan' and 'infinity': ASCII decimal notation only
+        raise InputError(f"{name} = {value!r} must be a number (ASCII digits, e.g. 32, 3e-4)")
     try:
         number = float(value)
     except (TypeError, ValueError):
@@ -242,26 +252,43 @@ MAX_SEEDS = 1_000_000     # seeds in one list (a sweep, a batch)
 
 
 def parse_seeds(text: str) -> list[int]:
-    """'100-131', '0,1,5-7' -> the seeds, in order, without repeats; InputError for anything else."""
+    """'100-131', '0,1,5-7' -> the seeds, in order, without repeats; InputError for anything else.
+
+    ASCII digits only (int() would take '１２' and '1_0'); repeats are found with a set, so the
+    longest list allowed (MAX_SEEDS) takes well under a second."""
     seeds: list[int] = []
+    seen: set[int] = set()
     for part in str(text).replace(" ", ",").split(","):
         if not part:
             continue
-        low, sep, high = part.partition("-")
-        try:
-            first, last = int(low), int(high) if sep else int(low)
-        except ValueError:
-            raise InputError(f"--seeds {text!r}: expected seeds like 100-131 or 0,1,5-7") from None
+        match = _SEED_PART.fullmatch(part)
+        if match is None:
+            raise InputError(f"--seeds {text!r}: expected seeds like 100-131 or 0,1,5-7 (ASCII digits)")
+        first = int(match.group(1))
+        last = int(match.group(2)) if match.group(2) is not None else first
         if first > last:
             raise InputError(f"--seeds {part}: the range is empty (from {first} down to {last}); write {last}-{first}")
-        if first < 0 or last > MAX_SEED:
+        if last > MAX_SEED:
             raise InputError(f"--seeds {part}: seeds must be in [0, {MAX_SEED}]")
         if last - first >= MAX_SEEDS:
             raise InputError(f"--seeds {part}: at most {MAX_SEEDS} seeds")
-        seeds.extend(s for s in range(first, last + 1) if s not in seeds)
+        new = [seed for seed in range(first, last + 1) if seed not in seen]
+        if len(seeds) + len(new) > MAX_SEEDS:
+            raise InputError(f"--seeds: at most {MAX_SEEDS} seeds in all")
+        seeds.extend(new)
+        seen.update(new)
     if not seeds:
         raise InputError(f"--seeds {text!r}: no seeds")
     return seeds
+
+
+_SEED_PART = re.compile(r"([0-9]{1,12})(?:-([0-9]{1,12}))?", re.ASCII)
+
+
+def check_threads(threads: int, name: str = "--threads") -> int:
+    if isinstance(threads, bool) or not isinstance(threads, int) or not 1 <= threads <= MAX_THREADS:
+        raise InputError(f"{name} = {threads!r} must be an integer in [1, {MAX_THREADS}]")
+    return threads
 
 
 def check_batched_supported(benchmark: str, algo: str) -> None:
@@ -288,8 +315,8 @@ class RunSpec:
         check_choice("method", self.method, METHODS)
         check_choice("algo", self.algo, ALGOS)
         steps = parse_number("steps", self.steps)
-        if steps != math.floor(steps) or steps < 1:
-            raise InputError(f"steps = {self.steps!r} must be an integer >= 1")
+        if steps != math.floor(steps) or not 1 <= steps <= MAX_STEPS:
+            raise InputError(f"steps = {self.steps!r} must be an integer in [1, {MAX_STEPS:.0e}]")
         self.steps = int(steps)
         self.config = validate(self.config, self.method, self.algo)
 

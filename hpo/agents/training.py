@@ -43,7 +43,7 @@ from hpo.agents.curve import EVAL_COLUMNS
 from hpo.agents.device import check_device
 from hpo.agents.evaluation import evaluate_model
 from hpo.agents.rundir import RunDirectory, RunRecord, run_id
-from hpo.agents.schema import RunSpec, check_seed
+from hpo.agents.schema import RunSpec, check_seed, check_threads
 
 EvalCallback = Callable[[OffPolicyAlgorithm, int], None]
 
@@ -91,6 +91,7 @@ def train(spec: RunSpec, *, seed: int, out_dir: str | Path | None = None, progre
     seed, device = check_seed(seed), check_device(device)
     _check_options(eval_callback, eval_every, eval_test_case, checkpoint_every, torch_threads, out_dir, resume,
                    tensorboard_dir)
+    build.check_replay_memory(spec)
     run = RunDirectory(out_dir) if out_dir is not None else None
     if run is not None:
         run.check_writable()
@@ -121,8 +122,7 @@ def _check_options(eval_callback: EvalCallback | None, eval_every: int | None, e
         raise InputError(f"eval_every = {eval_every!r} must be an integer >= 1 with an evaluation")
     if checkpoint_every is not None and checkpoint_every < 1:
         raise InputError(f"checkpoint_every = {checkpoint_every} must be >= 1")
-    if torch_threads < 1:
-        raise InputError(f"torch_threads = {torch_threads} must be >= 1")
+    check_threads(torch_threads, "torch_threads")
     if out_dir is None and resume:
         raise InputError("resume needs an out_dir")
     if tensorboard_dir is not None and Path(tensorboard_dir).exists() and not Path(tensorboard_dir).is_dir():

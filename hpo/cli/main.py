@@ -8,7 +8,10 @@ a warning is one line too.
 from __future__ import annotations
 
 import argparse
+import errno
+import os
 import re
+import signal
 import sys
 import warnings
 
@@ -62,11 +65,23 @@ def error(message: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
     try:
+        args = build_parser().parse_args(argv)
         with warnings.catch_warnings():
             warnings.showwarning = _one_line_warning
-            return int(args.func(args) or 0)
+            code = int(args.func(args) or 0)
+            sys.stdout.flush()     # here, not at exit: a full disk or a closed pipe is reported below
+            return code
+    except BrokenPipeError:
+        # `sec-hpo study list | head`: the reader is gone; say nothing more and exit as a shell would
+        _silence_stdout()
+        return 128 + signal.SIGPIPE.value
+    except OSError as exc:
+        if exc.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EIO) or exc.filename is not None:
+            raise
+        _silence_stdout()
+        error(f"cannot write the output: {exc.strerror}")
+        return 1
     except InputError as exc:
         error(str(exc))
         return 2
@@ -80,6 +95,16 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("sec-hpo: interrupted", file=sys.stderr)
         return 130
+
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null, so the interpreter's flush at exit does not fail once more."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):
+        pass
 
 
 if __name__ == "__main__":

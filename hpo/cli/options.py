@@ -10,6 +10,18 @@ STORAGE_HELP = ("database URL, e.g. sqlite:///study.db or postgresql://user@host
                 "variable SEC_HPO_STORAGE if set, else sqlite:///sec_hpo.db in the working directory)")
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Adds "(default: X)" to an option's help, unless the help already says its default or there
+    is none to say (None, False): argparse's own formatter printed "(default: None)" after help
+    that had named the default in words."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if "default" in text.lower() or action.default is None or action.default is False:
+            return text
+        return super()._get_help_string(action)
+
+
 def add_storage_option(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--storage", metavar="URL", help=STORAGE_HELP)
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from hpo.cli.options import add_storage_option
+from hpo.cli.options import HelpFormatter, add_storage_option
 
 BANDS = ("std", "sem", "bootstrap")  # reports.curves.BANDS, without importing matplotlib for --help
 
@@ -15,7 +15,7 @@ def register(subparsers) -> None:
         description="Write the report of sweep --sweep into --out: learning curves, box plots, result tables, the "
                     "best agents re-evaluated from their saved models (steady-state blocks, time series), study "
                     "figures with --study, a reproducibility card and index.html (viewable offline).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     report.add_argument("--sweep", required=True, metavar="NAME", help="sweep name")
     report.add_argument("--study", metavar="NAME", help="HPO study whose figures to add")
     report.add_argument("--out", required=True, metavar="DIR", help="report folder (index.html)")

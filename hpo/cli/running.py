@@ -3,6 +3,7 @@ code) for a worker stopped by a signal or a study halted by a code error."""
 from __future__ import annotations
 
 import logging
+import signal
 import sys
 from typing import Callable
 
@@ -13,8 +14,17 @@ def log_setup() -> None:
     optuna.logging.set_verbosity(optuna.logging.WARNING)
 
 
+def signal_exit_code(interrupted: BaseException) -> int:
+    """128 + the signal's number, as a shell reports a process its signal ended (SIGTERM 143,
+    SIGINT 130); Interrupted carries the signal's name."""
+    try:
+        return 128 + signal.Signals[str(interrupted)].value
+    except KeyError:
+        return 128 + signal.SIGINT.value
+
+
 def serve(start: Callable, command: str, name: str) -> int:
-    """Run a worker command's `start()`: 0 when nothing is left, 130 when stopped by a signal."""
+    """Run a worker command's `start()`: 0 when nothing is left, 128 + N when stopped by signal N."""
     from hpo.execution import pool
 
     log_setup()
@@ -23,7 +33,7 @@ def serve(start: Callable, command: str, name: str) -> int:
     except pool.Interrupted as exc:
         print(f"sec-hpo: worker stopped by {exc}: its running trial was failed and re-queued; any worker or "
               f"`sec-hpo {command} resume {name}` continues", file=sys.stderr)
-        return 130
+        return signal_exit_code(exc)
     print(result.text())
     return 0
 
@@ -45,6 +55,10 @@ def run_guarded(start: Callable, name: str, storage_url: str | None, kind: str =
     except pool.Interrupted as exc:
         print(f"sec-hpo: interrupted by {exc}: running {work} were failed and re-queued; continue with "
               f"`sec-hpo {kind} resume {name}`", file=sys.stderr)
-        return 130
+        return signal_exit_code(exc)
     print(result.text())
+    if getattr(result, "all_failed", lambda: False)():
+        print(f"sec-hpo: error: {kind} {name}: every {work[:-1]} failed (see the log above); fix the cause, then "
+              f"`sec-hpo {kind} resume {name}`", file=sys.stderr)
+        return 1
     return 0

@@ -10,7 +10,7 @@ import argparse
 import json
 
 from hpo.agents.schema import ENGINES
-from hpo.cli.options import add_executor_options, add_storage_option, add_worker_options, device
+from hpo.cli.options import HelpFormatter, add_executor_options, add_storage_option, add_worker_options, device
 from hpo.cli.running import run_guarded, serve
 
 
@@ -25,7 +25,7 @@ def register(subparsers) -> None:
         "run", help="create a sweep (or add seeds to it) and train its cells",
         description="Create sweep --name, or add new --seeds to it (same configuration only), and train every "
                     "cell (configuration x method x seed) that is not done.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     run.add_argument("--config", default="paper", metavar="paper|FILE|study:NAME[#K]",
                      help="the paper's configuration, a run file (studies/runs/), or the K best trials of a study")
     run.add_argument("--benchmark", help="benchmark (default: the config's, else grid)")

@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     from envs.registry import get_test_case
     from hpo.agents.rundir import read_run_record, run_id
     from hpo.agents.runfile import new_run, resumed_run
-    from hpo.agents.schema import check_seed
+    from hpo.agents.schema import check_seed, check_threads
     from hpo.agents.training import train
 
     flags = {k: v for k, v in dict(benchmark=args.benchmark, method=args.method, algo=args.algo,
@@ -105,8 +105,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--checkpoint-every = {args.checkpoint_every} must be >= 1")
     threads = args.threads if args.threads is not None else record.torch_threads if record else 1
     device = args.device if args.device is not None else record.device if record else "cpu"
-    if threads < 1:
-        raise InputError(f"--threads = {threads} must be >= 1")
+    check_threads(threads)
     result = train(spec, seed=seed, out_dir=out, progress=not args.no_progress,
                    resume=args.resume, checkpoint_every=args.checkpoint_every, torch_threads=threads, device=device,
                    eval_every=args.eval_every, eval_test_case=eval_case, tensorboard_dir=args.tensorboard)

@@ -43,3 +43,25 @@ def check_output_file(option: str, path: str | Path, suffixes: tuple[str, ...] |
     if suffixes is not None and path.suffix.lower() not in suffixes:
         raise InputError(f"{option}: {path}: expected a {' or '.join(suffixes)} file")
     return path
+
+
+SYSTEM_DIRS = (Path("/proc"), Path("/sys"), Path("/dev"))
+
+
+def check_output_dir(option: str, path: str | Path) -> Path:
+    """`path` (resolved) as a folder the command can make or write into, checked before any work:
+    InputError for an existing non-directory, a folder under /proc, /sys or /dev, or a nearest
+    existing ancestor that is not a writable directory (`--root /dev/null/x`)."""
+    path = Path(path).expanduser().resolve()
+    if any(path == top or top in path.parents for top in SYSTEM_DIRS):
+        raise InputError(f"{option} {path}: a system folder; give a folder for results")
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{option} {path}: exists and is not a directory")
+    ancestor = path
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise InputError(f"{option} {path}: {ancestor} is not a directory")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise InputError(f"{option} {path}: {ancestor} is not writable")
+    return path

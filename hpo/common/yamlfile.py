@@ -26,6 +26,24 @@ class _NoAliasLoader(yaml.SafeLoader):
                              "write the values out")
         return super().compose_node(parent, index)
 
+    def construct_mapping(self, node, deep=False):
+        # PyYAML keeps the last of two equal keys without a word: refuse them instead
+        if isinstance(node, yaml.MappingNode):
+            lines: dict = {}
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":
+                    continue
+                key = self.construct_object(key_node, deep=True)
+                line = key_node.start_mark.line + 1
+                try:
+                    if key in lines:
+                        raise InputError(f"duplicate key {str(key)[:80]!r} at line {line} (first at line "
+                                         f"{lines[key]}); a key may appear once")
+                    lines[key] = line
+                except TypeError:   # an unhashable key: SafeLoader's own error follows
+                    continue
+        return super().construct_mapping(node, deep=deep)
+
 
 def read_yaml(path: str | Path) -> Any:
     """The content of the YAML file `path`; InputError for a missing, oversized or malformed file."""

@@ -167,8 +167,30 @@ def _environment(values: dict[str, str]) -> Iterator[None]:
                 os.environ[key] = value
 
 
+ORPHAN_GRACE_S = 60.0     # how long an orphaned worker may take to fail its trial before it exits hard
+
+
+def _exit_with_parent() -> None:
+    """Stop this worker when the process that started it dies (`kill -9` of `sweep run`): a SIGTERM
+    to itself fails and re-queues its running trial as any stop does, so it takes no new one; if
+    that has not ended the process within ORPHAN_GRACE_S, it exits hard (its trial is then stale)."""
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        parent.join()
+        log.warning("the parent process (pid %s) is gone: stopping", parent.pid)
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(ORPHAN_GRACE_S)
+        os._exit(CODE_ERROR_EXIT)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
 def _worker_main(target: Callable[[Worker], None], worker: Worker) -> None:
     signals = StopSignals.install()
+    _exit_with_parent()
     sys.stdout.reconfigure(line_buffering=True)
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s w{worker.index} %(message)s",
                         datefmt="%H:%M:%S", stream=sys.stdout)

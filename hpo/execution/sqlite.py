@@ -4,8 +4,10 @@ as one line, and read-only connections that write nothing beside the file (see
 hpo.execution.storage for why)."""
 from __future__ import annotations
 
+import atexit
 import contextlib
 import functools
+import multiprocessing
 import random
 import sqlite3
 import time
@@ -95,9 +97,41 @@ for _name in sorted(BaseStorage.__abstractmethods__ | BaseHeartbeat.__abstractme
     setattr(RetryingRDBStorage, _name, _retrying(getattr(RDBStorage, _name)))
 
 
+CHECKPOINT_TIMEOUT_S = 2.0   # how long the checkpoint at exit waits for another process's readers
+_written: set[Path] = set()  # the SQLite files this process opened for writing
+
+
 def enable_wal(path: Path) -> None:
     with contextlib.closing(sqlite3.connect(path, timeout=BUSY_TIMEOUT_S)) as connection:
         connection.execute("PRAGMA journal_mode=WAL")
+    if not _written:
+        atexit.register(checkpoint_written)
+    _written.add(Path(path).resolve())
+
+
+def checkpoint(path: Path) -> bool:
+    """Move the commits in `path`'s -wal file into the database file and empty the -wal file, so a
+    copy of the .db file alone holds every study. True when the whole log was moved (False while
+    another process reads or writes: its last exit checkpoints then)."""
+    if not Path(path).is_file():
+        return False
+    try:
+        with contextlib.closing(sqlite3.connect(path, timeout=CHECKPOINT_TIMEOUT_S)) as connection:
+            busy, _, _ = connection.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()
+            return busy == 0
+    except sqlite3.Error:
+        return False
+
+
+def checkpoint_written() -> None:
+    """At the exit of the main process (the command, not its workers): checkpoint every SQLite
+    database it wrote. Without this the data stays in X.db-wal: the connections are never closed
+    one by one (SQLite's own checkpoint at the last close), and a small study never reaches the
+    automatic checkpoint's 1000 pages."""
+    if multiprocessing.parent_process() is not None:
+        return
+    for path in sorted(_written):
+        checkpoint(path)
 
 
 def sqlite_pragmas(connection: sqlite3.Connection, record) -> None:

@@ -124,12 +124,16 @@ def create_study(storage: BaseStorage, name: str, directions: Sequence[str] = ("
     if name in study_names(storage):
         raise InputError(f"study {name!r} already exists in {_where(storage)}; continue it with "
                          f"`sec-hpo study resume {name}` or pick another --name")
+    verbosity = optuna.logging.get_verbosity()
+    optuna.logging.set_verbosity(max(verbosity, optuna.logging.WARNING))   # no "[I ...] A new study created"
     try:
         return optuna.create_study(storage=storage, study_name=name, directions=list(directions))
     except optuna.exceptions.DuplicatedStudyError:
         # another process created it between the check above and here
         raise InputError(f"study {name!r} already exists in {_where(storage)} (created by another process "
                          "just now); pick another --name") from None
+    finally:
+        optuna.logging.set_verbosity(verbosity)
 
 
 def load_study(storage: BaseStorage, name: str, *, sampler: optuna.samplers.BaseSampler | None = None,

@@ -17,10 +17,11 @@ from typing import Any
 from envs.errors import InputError
 from envs.registry import get_benchmark
 from hpo.agents import schema
+from hpo.common.atomic import check_output_dir
 from hpo.execution import storage
 from hpo.pipelines.scales import BenchmarkScale, Scale, TuneScale, read_scale
 from hpo.studies import engine as study_engine
-from hpo.studies.definition import StudyDefinition, load_definition
+from hpo.studies.definition import MAX_TRIALS, StudyDefinition, count, load_definition
 from hpo.sweeps import engine as sweep_engine
 from hpo.sweeps.problem import check_engine
 from hpo.sweeps.variants import resolve_variants
@@ -97,17 +98,22 @@ def check(scale: Scale, benchmarks: list[str], storage_url: str, engine: str | N
 
 def reproduce(scale_name: str, benchmarks: list[str], out: str | Path, *, workers: int | None = None,
               storage_url: str | None = None, progress: bool = True, engine: str | None = None,
-              batch_size: int | None = None, device: str = "cpu") -> dict[str, Path]:
+              batch_size: int | None = None, device: str = "cpu", trials: int | None = None) -> dict[str, Path]:
     """Tune (where the scale says so), sweep and report every benchmark of `benchmarks` at the
-    scale; {benchmark: index.html}. `engine` and `batch_size` are the sweeps' (hpo.sweeps.engine.run;
+    scale; {benchmark: index.html}. `trials` sets every tuning study's budget of finished trials
+    (None: each study file's own), the same for both methods, so a machine can size the tuning.
+    `engine` and `batch_size` are the sweeps' (hpo.sweeps.engine.run;
     None: as stored, new sweeps sb3; a study trains with its own file's engine); the workers train
     on the torch `device`."""
     scale = read_scale(scale_name)
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out {out}: exists and is not a directory")
+    out = check_output_dir("--out", out)
     if workers is not None and not 1 <= workers <= 4096:
         raise InputError(f"--workers {workers} must be in [1, 4096]")
+    if trials is not None:
+        untuned = [b for b in benchmarks if scale.benchmarks.get(b) is not None and scale.benchmarks[b].tune is None]
+        if untuned:
+            raise InputError(f"--trials: scale {scale.name} tunes nothing on {', '.join(untuned)} (no tune entry)")
+        count("--trials", trials, 1, MAX_TRIALS)
     url = storage.resolve_url(storage_url) if storage_url else default_storage(out)
     check(scale, benchmarks, url, engine, batch_size)
     out.mkdir(parents=True, exist_ok=True)
@@ -116,7 +122,7 @@ def reproduce(scale_name: str, benchmarks: list[str], out: str | Path, *, worker
         entry, name = scale.benchmarks[benchmark], sweep_name(scale.name, benchmark)
         print(f"== {benchmark} ({j}/{len(benchmarks)}), scale {scale.name}: {scale.description}", flush=True)
         if entry.tune is not None:
-            _tune(scale, benchmark, url, workers or scale.workers, device)
+            _tune(scale, benchmark, url, workers or scale.workers, device, trials)
         status = _sweep(scale, benchmark, entry, url, out, workers=workers or scale.workers, progress=progress,
                         engine=engine, batch_size=batch_size, device=device)
         print(_baseline_text(status.baseline) + "\n" + status.text(), flush=True)
@@ -126,18 +132,22 @@ def reproduce(scale_name: str, benchmarks: list[str], out: str | Path, *, worker
     return reports
 
 
-def _tune(scale: Scale, benchmark: str, url: str, workers: int, device: str) -> None:
-    """Run each method's study to its budget (launch, or resume what an earlier call began)."""
+def _tune(scale: Scale, benchmark: str, url: str, workers: int, device: str, trials: int | None = None) -> None:
+    """Run each method's study to its budget (`trials`, else its file's; launch, or resume what an
+    earlier call began)."""
     studies = tuning_studies(scale, benchmark)
     tune: TuneScale = scale.benchmarks[benchmark].tune
     for k, ((name, definition), path) in enumerate(zip(studies.items(), tune.studies), 1):
-        print(f"   tuning {k}/{len(studies)}: study {name} ({definition.method}, {definition.trials} trials of "
+        budget = trials or definition.trials
+        print(f"   tuning {k}/{len(studies)}: study {name} ({definition.method}, {budget} trials of "
               f"{definition.problem.budget_steps} steps x {definition.objective.seeds_per_trial} seeds, "
               f"engine {definition.problem.engine}, {workers} workers; trials finished before are kept)", flush=True)
         if storage.study_exists(url, name):
-            status = study_engine.resume(name, storage_url=url, workers=workers, definition_path=path, device=device)
+            status = study_engine.resume(name, storage_url=url, workers=workers, definition_path=path, device=device,
+                                         trials=trials)
         else:
-            status = study_engine.launch(path, name=name, storage_url=url, workers=workers, device=device)
+            status = study_engine.launch(path, name=name, storage_url=url, workers=workers, device=device,
+                                         trials=trials)
         print(status.text(), flush=True)
 
 

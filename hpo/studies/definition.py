@@ -114,6 +114,18 @@ class StudyDefinition:
         return data
 
 
+def _section(data: dict[str, Any], key: str, where: str = "") -> Any:
+    """`data[key]`, {} when the key is absent or null (the defaults). An empty list or string is
+    refused: `objective: []` once became the default objective (40x heavier) without a word."""
+    value = data.get(key)
+    if value is None:
+        return {}
+    if not isinstance(value, dict) and not value and not isinstance(value, (int, float)):
+        name = f"{where}.{key}" if where else key
+        raise InputError(f"{name}: {value!r} is empty; omit {key} for its defaults or give its settings")
+    return value
+
+
 def objective_dict(objective: ObjectiveSpec) -> dict[str, Any]:
     data = dataclasses.asdict(objective)
     data["seed_pool"] = objective.seed_pool.text()
@@ -152,13 +164,13 @@ def parse_definition(data: Any) -> StudyDefinition:
     check_keys(data, COMMON_KEYS[:2] + kind.KEYS + COMMON_KEYS[2:])
     problem = kind.parse(data, benchmark, method)
     seed = count("seed", data.get("seed", StudyDefinition.seed), 0, MAX_SEED)
-    objectives = _parse_objectives(data.get("objective") or {}, benchmark, seed)
+    objectives = _parse_objectives(_section(data, "objective"), benchmark, seed)
     for objective in objectives:
         problem.check_objective(objective)
-    pruner = _parse_pruner(data.get("pruner") or {})
+    pruner = _parse_pruner(_section(data, "pruner"))
     _check_pruner(pruner, objectives)
     problem.check_pruner(pruner)
-    sampler = _parse_sampler(data.get("sampler") or {})
+    sampler = _parse_sampler(_section(data, "sampler"))
     if sampler.name == "cmaes" and len(objectives) > 1:
         raise InputError("sampler.name = cmaes optimises one objective; use tpe, random or gp")
     return StudyDefinition(
@@ -166,7 +178,7 @@ def parse_definition(data: Any) -> StudyDefinition:
         trials=count("trials", data.get("trials", StudyDefinition.trials), 1, MAX_TRIALS),
         workers=count("workers", data.get("workers", StudyDefinition.workers), 1, MAX_WORKERS),
         seed=seed, sampler=sampler, pruner=pruner, objectives=objectives,
-        select=_parse_select(data.get("select"), len(objectives)), lease=_parse_lease(data.get("lease") or {}))
+        select=_parse_select(data.get("select"), len(objectives)), lease=_parse_lease(_section(data, "lease")))
 
 
 def _parse_sampler(data: Any) -> SamplerSpec:
@@ -283,7 +295,7 @@ def _parse_objective(data: Any, benchmark: str, study_seed: int, name: str) -> O
         raise InputError(f"{name}.quantile: only used by aggregate quantile")
     spec = ObjectiveSpec(
         test_case=str(data.get("test_case", ObjectiveSpec.test_case)),
-        options=mapping(f"{name}.options", data.get("options") or {}),
+        options=mapping(f"{name}.options", _section(data, "options", name)),
         seeds_per_trial=count(f"{name}.seeds_per_trial", data.get("seeds_per_trial", 1), 1, 1000),
         seed_pool=_parse_seed_pool(data.get("seed_pool"), study_seed),
         metric=schema.check_choice(f"{name}.metric", data.get("metric", "mean_reward"), tuple(METRICS)),

@@ -168,6 +168,12 @@ def resume(name: str, *, storage_url: str | None = None, trials: int | None = No
     read_file = definition_path is not None or (source is not None and Path(source).is_file())
     overrides = {**study.user_attrs.get(OVERRIDES_ATTR, {}), **_given(trials, workers)}
     definition = (load_definition(source) if read_file else stored).with_overrides(**overrides)
+    for what in ("benchmark", "method"):
+        # not even with --force: the study's trials would mix two problems (PI trials and agent trials)
+        if getattr(definition, what) != getattr(stored, what):
+            raise InputError(f"study {name!r}: {source if read_file else 'its definition'} has {what} "
+                             f"{getattr(definition, what)}, the study {getattr(stored, what)}; a study keeps its "
+                             f"{what}: launch a new study with --name")
     if fingerprint(definition) != study.user_attrs.get("fingerprint"):
         changes = describe_changes(study.user_attrs.get("fingerprint_parts", {}), fingerprint_parts(definition))
         if not force:

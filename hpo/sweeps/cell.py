@@ -19,6 +19,7 @@ fingerprint: an agent does not depend on the engine that trained it beyond float
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -30,11 +31,13 @@ from typing import Any
 
 import optuna
 
+from envs.errors import InputError
 from hpo.agents.batched import training as batched_training
 from hpo.agents.callbacks import TrainingDiverged
 from hpo.agents.evaluation import evaluate_model, load_agent
 from hpo.agents.rundir import RunDirectory
 from hpo.agents.training import train
+from hpo.common import files
 from hpo.common.provenance import git_revision
 from hpo.execution.workers import BatchObjective
 from hpo.studies.problem import make_test_case
@@ -56,7 +59,7 @@ class CellObjective:
         cell = self.problem.cell(trial.user_attrs["cell"])
         final = self.problem.run_dir(cell)
         try:
-            outcome = read_cell(final) or self._train_and_score(trial, cell, final)
+            outcome = read_cell(final, cell) or self._train_and_score(trial, cell, final)
         except Exception as exc:      # a failed cell fails alone (module docstring)
             outcome = exc
         return self._record(trial, outcome)
@@ -94,6 +97,7 @@ class CellObjective:
         result = {"cell": cell.attrs(), "metrics": metrics, "run_dir": str(final), "train_s": round(train_s, 3),
                   "eval_s": round(time.perf_counter() - start, 3), "steps_per_s": steps_per_s,
                   "git_revision": git_revision()}
+        result["checksum"] = result_checksum(result)
         partial = partial_dir(final)
         (partial / CELL_FILE).write_text(json.dumps(result, indent=2) + "\n")
         (partial / COMPLETE_MARKER).write_text("")
@@ -118,9 +122,9 @@ class BatchedCellObjective(CellObjective, BatchObjective):
         cells = [self.problem.cell(trial.user_attrs["cell"]) for trial in trials]
         finals = [self.problem.run_dir(cell) for cell in cells]
         outcomes: list[Outcome | None] = []
-        for final in finals:
+        for cell, final in zip(cells, finals):
             try:
-                outcomes.append(read_cell(final))
+                outcomes.append(read_cell(final, cell))
             except Exception as exc:
                 outcomes.append(exc)
         todo = [i for i, outcome in enumerate(outcomes) if outcome is None]
@@ -174,13 +178,44 @@ def partial_dir(final: Path) -> Path:
     return final.with_name(final.name + ".partial")
 
 
-def read_cell(run_dir: Path) -> dict[str, Any] | None:
-    """The stored result of a complete cell directory, None where there is none."""
+def result_checksum(result: dict[str, Any]) -> str:
+    """SHA-256 of a cell result's cell, metrics and run directory: an edited or damaged cell.json
+    no longer matches it (not a signature: it catches edits and damage, not a forger who
+    recomputes it, who could as well edit the database)."""
+    text = json.dumps({key: result.get(key) for key in ("cell", "metrics", "run_dir")}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def read_cell(run_dir: Path, cell: Cell) -> dict[str, Any] | None:
+    """The stored result of `cell`'s complete directory, None where there is none. A cell.json that
+    is not `cell`'s (another key or seed) or fails its checksum is not trusted: the cell fails
+    with the reason (InputError), and its directory is left for a look; removing it trains the
+    cell again at the next `sweep resume`."""
     if not (run_dir / COMPLETE_MARKER).is_file():
         if run_dir.exists():        # a directory under the final name without the marker is not ours
             shutil.rmtree(run_dir)
         return None
-    return json.loads((run_dir / CELL_FILE).read_text())
+    result = json.loads(files.read_bytes(run_dir / CELL_FILE, files.JSON_MAX))
+    problem = _mismatch(result, cell)
+    if problem is not None:
+        raise InputError(f"{run_dir / CELL_FILE} is not trusted: {problem}; remove {run_dir} to train the cell "
+                         "again")
+    return result
+
+
+def _mismatch(result: Any, cell: Cell) -> str | None:
+    """Why `result` is not `cell`'s untouched result, None when it is."""
+    if not isinstance(result, dict) or not isinstance(result.get("cell"), dict):
+        return "not a cell result"
+    stored = result["cell"]
+    for key in ("key", "seed", "method", "config"):
+        if stored.get(key) != cell.attrs()[key]:
+            return f"its {key} is {str(stored.get(key))[:40]!r}, the cell's {str(cell.attrs()[key])[:40]!r}"
+    if result.get("checksum") != result_checksum(result):
+        return "its checksum does not match its metrics (edited or damaged)"
+    if not isinstance(result.get("metrics"), dict):
+        return "no metrics"
+    return None
 
 
 def _fsync_dir(path: Path) -> None:

@@ -22,6 +22,7 @@ from optuna.trial import TrialState
 from envs.errors import InputError
 from envs.registry import get_benchmark
 from hpo.agents import schema
+from hpo.common.atomic import check_output_dir
 from hpo.execution import lease, storage
 from hpo.execution.executors import get_executor
 from hpo.studies.definition import StudyDefinition
@@ -77,9 +78,11 @@ def run(*, source: str = "paper", benchmark: str | None = None, methods: list[st
     problem = SweepProblem(algo=variants.algo, steps=steps, methods=tuple(methods),
                            seeds=tuple(dict.fromkeys([*(stored.problem.seeds if stored else ()), *seed_list])),
                            variants=variants.variants, test_cases=tuple(cases),
-                           root=str(Path(root if root is not None else DEFAULT_ROOT / name).resolve()),
+                           root=str(check_output_dir("--root", root if root is not None else DEFAULT_ROOT / name)),
                            source=source, tuning_seeds=variants.tuning_seeds, benchmark=benchmark, **settings)
     cells = len(problem.specs) * len(problem.seeds)
+    if cells == 0:
+        raise InputError(f"--config {source}: no configuration for {', '.join(methods)}")
     if cells > MAX_CELLS:
         raise InputError(f"{cells} cells: at most {MAX_CELLS} per sweep")
     definition = StudyDefinition(benchmark, "sweep", problem, trials=cells, workers=workers)

@@ -24,7 +24,7 @@ from hpo.studies.parse import check_keys, count, mapping
 from hpo.studies.problem import Problem
 from hpo.sweeps.cells import Cell, Variant, cell_key
 
-MAX_BATCH = 4096
+MAX_BATCH = schema.MAX_BATCH
 
 
 @dataclass(frozen=True)
@@ -129,6 +129,10 @@ class SweepProblem(Problem):
         return Cell(label, method, seed, cell_key(spec, seed), spec)
 
     def run_dir(self, cell: Cell) -> Path:
+        """The cell's directory, always inside root: a label read from a database is checked here,
+        so a forged one ('..', 'a/b') cannot place a cell elsewhere."""
+        if cell.variant in ("", ".", "..") or "/" in cell.variant or "\\" in cell.variant or "\0" in cell.variant:
+            raise InputError(f"sweep variant label {cell.variant[:60]!r} is not a folder name (a damaged database?)")
         return Path(self.root) / cell.variant / f"{run_id(cell.spec, cell.seed)}-{cell.key[:10]}"
 
 

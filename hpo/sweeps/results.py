@@ -47,6 +47,11 @@ class SweepStatus:
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+    def all_failed(self) -> bool:
+        """No cell is done and some failed: the command that ran it did not succeed."""
+        states = [counts for counts in self.counts.values()]
+        return not any(c.get("done", 0) for c in states) and any(c.get("failed", 0) for c in states)
+
     def text(self) -> str:
         lines = [f"sweep {self.name}: {self.benchmark}, config {self.source}, {self.steps} steps per cell"]
         for method, counts in self.counts.items():
@@ -55,6 +60,9 @@ class SweepStatus:
             eta = f", ETA {datetime.timedelta(seconds=round(self.eta_s))}" if self.eta_s else ""
             lines.append(f"  throughput {self.cells_per_hour:.1f} cells/h{eta}")
         for run in self.runs:
+            if run["state"] == "stale":
+                lines.append(f"  stale: {run['method']} seed {run['seed']} ({run['config']}): {run['stale']}; "
+                             f"`sec-hpo sweep resume {self.name}` trains it again")
             if run["state"] == "running":
                 lines.append(f"  running: {run['method']} seed {run['seed']} ({run['config']}) at step "
                              f"{run.get('progress_steps') or 0}/{self.steps}")
@@ -78,15 +86,18 @@ def status(name: str, *, storage_url: str | None = None, definition: StudyDefini
     latest = latest_attempts(study)
     runs = []
     counts = {m: {"done": 0, "running": 0, "failed": 0, "pending": 0} for m in problem.methods}
+    stale = {trial.number: reason for trial, reason in lease.stale_trials(study, definition.lease)}
     for trial in latest.values():
         cell, state = trial.user_attrs["cell"], CELL_STATES.get(trial.state, trial.state.name.lower())
+        if trial.number in stale:
+            state = "stale"      # its holder is gone: `sweep resume` re-queues it
         counts.setdefault(cell["method"], {}).setdefault(state, 0)
         counts[cell["method"]][state] += 1
         metrics = trial.user_attrs.get("metrics", {})
         runs.append({"config": cell["config"], "method": cell["method"], "seed": cell["seed"], "state": state,
                      "metrics": {case: m["mean_reward"] for case, m in metrics.items()},
                      "progress_steps": trial.user_attrs.get("progress_steps"), "error": trial.user_attrs.get("error"),
-                     "run_dir": trial.user_attrs.get("run_dir")})
+                     "run_dir": trial.user_attrs.get("run_dir"), "stale": stale.get(trial.number)})
     done = [t for t in latest.values() if t.state == TrialState.COMPLETE and t.datetime_start and t.datetime_complete]
     rate = eta = None
     if done:
@@ -94,7 +105,8 @@ def status(name: str, *, storage_url: str | None = None, definition: StudyDefini
         busy_s = sum((t.datetime_complete - t.datetime_start).total_seconds()
                      / len(t.user_attrs.get(lease.BATCH_ATTR, [t.number])) for t in done)
         rate = 3600.0 * len(done) / max(busy_s, 1e-9) * definition.workers
-        left = sum(t.state in (TrialState.RUNNING, TrialState.WAITING) for t in latest.values())
+        left = sum(t.state in (TrialState.RUNNING, TrialState.WAITING) and t.number not in stale
+                   for t in latest.values())
         eta = 3600.0 * left / rate if left else None
     primary = problem.primary_test_case
     configs = []

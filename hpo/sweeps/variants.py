@@ -8,6 +8,7 @@ SEC-DDPG and a DDPG study tuned with the same budget, re-validated side by side)
 is labelled `NAME.trialN`, so every figure and table names the study and the trial."""
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,13 @@ class VariantSource:
     tuning_seeds: tuple[int, ...] = ()
 
 
+def file_label(path: str | Path) -> str:
+    """A run file's variant label, safe as a folder name: its stem in letters, digits, '-', '_' and
+    '.', without leading dots ('...yaml' once gave '..', and its cells landed outside --root)."""
+    label = re.sub(r"[^A-Za-z0-9_.-]+", "_", Path(path).stem).lstrip(".")[:100]
+    return label or "run"
+
+
 def for_method(config: dict[str, Any], method: str, algo: str) -> schema.Config:
     """`config` as a config of `method`: the fields that exist for it (the rest keep the schema's values)."""
     names = {f.name for f in schema.fields_for(method, algo)}
@@ -43,13 +51,14 @@ def for_method(config: dict[str, Any], method: str, algo: str) -> schema.Config:
 def resolve_variants(source: str, benchmark: str | None, methods: list[str], storage_url: str | None) -> VariantSource:
     """The variants of `source` (module docstring) for `methods` (empty: the source's own)."""
     if source == "paper":
-        return VariantSource((Variant("paper", {m: schema.paper_config(benchmark or "grid", m) for m in methods}),))
+        return VariantSource((Variant("paper", {m: schema.paper_config(benchmark or "grid", m)
+                                                for m in methods or schema.METHODS}),))
     if source.startswith("study:"):
         parts = [_from_study(part[len("study:"):], methods, storage_url) for part in source.split("+")]
         return parts[0] if len(parts) == 1 else _joined(source, parts)
     spec = read_run_file(source)
     configs = {m: for_method(spec.config, m, spec.algo) for m in methods or [spec.method]}
-    return VariantSource((Variant(Path(source).stem, configs),), spec.benchmark, spec.steps, spec.algo,
+    return VariantSource((Variant(file_label(source), configs),), spec.benchmark, spec.steps, spec.algo,
                          (spec.method,))
 
 
@@ -77,9 +86,9 @@ def _drawn_as(trial) -> int:
 def _from_study(text: str, methods: list[str], storage_url: str | None) -> VariantSource:
     if not text.startswith("study:") and "study:" in text:
         raise InputError(f"--config study:{text}: join studies with +, e.g. study:A#3+study:B#3")
-    name, _, top = text.partition("#")
-    k = int(top) if top.isdigit() and int(top) >= 1 else None
-    if top and k is None:
+    name, sep, top = text.partition("#")
+    k = int(top) if top.isascii() and top.isdigit() and int(top) >= 1 else None
+    if sep and k is None:   # 'NAME#', 'NAME#0', 'NAME#３' (int() reads full-width digits)
         raise InputError(f"--config study:{text}: expected study:NAME or study:NAME#K with K >= 1")
     url = storage.resolve_url(storage_url)
     if not storage.study_exists(url, name):

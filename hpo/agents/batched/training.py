@@ -37,7 +37,10 @@ def check_batch(spec: schema.RunSpec, seeds: Sequence[int]) -> list[int]:
     if not seeds:
         raise InputError("seeds: give at least one seed")
     if len(set(seeds)) != len(seeds):
-        raise InputError(f"seeds must be distinct, got {seeds}")
+        raise InputError(f"seeds must be distinct, got {seeds[:20]}{' ...' if len(seeds) > 20 else ''}")
+    if len(seeds) > schema.MAX_BATCH:
+        raise InputError(f"{len(seeds)} seeds: a batch trains at most {schema.MAX_BATCH}")
+    build.check_replay_memory(spec, len(seeds))
     return seeds
 
 
@@ -149,8 +152,7 @@ def train_batched_into(spec: schema.RunSpec, seeds: Sequence[int], run_dirs: Seq
     `on_progress(steps)` as in fit_batched."""
     seeds = check_batch(spec, seeds)
     device = check_device(device)
-    if torch_threads < 1:
-        raise InputError(f"torch_threads = {torch_threads} must be >= 1")
+    schema.check_threads(torch_threads, "torch_threads")
     if run_dirs and len(run_dirs) != len(seeds):
         raise ValueError(f"{len(run_dirs)} run directories for {len(seeds)} seeds")
     runs = [RunDirectory(Path(path)) for path in run_dirs]
