@@ -12,6 +12,7 @@ Input, a plain dict (every key optional; an absent one is written as "not record
 """
 from __future__ import annotations
 
+import re
 from typing import Any, Mapping
 
 import pandas as pd
@@ -27,23 +28,46 @@ def study_budget(trials: pd.DataFrame) -> dict[str, Any]:
 
 
 def _seeds(seeds) -> str:
+    """'1000: 0-999' (runs of consecutive seeds as ranges, in the given order)."""
     if seeds is None:
         return NOT_RECORDED
-    return f"{len(seeds)}: {', '.join(str(s) for s in seeds)}" if len(seeds) else "none"
+    if not len(seeds):
+        return "none"
+    runs: list[list[int]] = []
+    for seed in (int(s) for s in seeds):
+        if runs and seed == runs[-1][1] + 1:
+            runs[-1][1] = seed
+        else:
+            runs.append([seed, seed])
+    return f"{len(seeds)}: " + ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
+
+
+MARKDOWN_SPECIAL = re.compile(r"([\\`*\[\]<>|~])")    # markup anywhere in a line (links, emphasis, HTML, tables)
+
+
+def code(text: Any) -> str:
+    """`text` as an inline code span (literal in Markdown; a backtick in it becomes ')."""
+    return "`" + " ".join(str(text).split()).replace("`", "'") + "`"
+
+
+def md(text: Any) -> str:
+    """`text` as Markdown text, not markup: backslash before each character Markdown or HTML would
+    read (a study or parameter name such as `<img onerror=...>` or `*x*` shows as written)."""
+    return MARKDOWN_SPECIAL.sub(r"\\\1", " ".join(str(text).split()))
 
 
 def reproducibility_card(card: Mapping[str, Any], title: str = "Reproducibility card") -> str:
     lines = [f"# {title}", ""]
     lines += ["## Search space", ""]
     space = card.get("search_space")
-    lines += [f"- `{name}`: {text}" for name, text in space.items()] if space else [f"- {NOT_RECORDED}"]
+    lines += [f"- {code(name)}: {md(text)}" for name, text in space.items()] if space else [f"- {NOT_RECORDED}"]
     lines += ["", "## Budget (pruned and failed trials included)", ""]
     budget = card.get("budget")
     if budget:
         lines += ["| stage | env steps | CPU hours | trials |", "|---|---|---|---|"]
         for stage, entry in budget.items():
-            trials = ", ".join(f"{state} {n}" for state, n in entry.get("trials", {}).items()) or NOT_RECORDED
-            lines.append(f"| {stage} | {entry.get('env_steps', NOT_RECORDED)} | "
+            trials = ", ".join(f"{md(state)} {n}" for state, n in entry.get("trials", {}).items()) or NOT_RECORDED
+            lines.append(f"| {md(stage)} | {entry.get('env_steps', NOT_RECORDED)} | "
                          f"{_hours(entry.get('cpu_hours'))} | {trials} |")
         steps = [e["env_steps"] for e in budget.values() if "env_steps" in e]
         hours = [e["cpu_hours"] for e in budget.values() if "cpu_hours" in e]
@@ -56,12 +80,12 @@ def reproducibility_card(card: Mapping[str, Any], title: str = "Reproducibility 
     incumbents = card.get("incumbents")
     if incumbents:
         for method, config in incumbents.items():
-            lines.append(f"- {method}: " + ", ".join(f"`{k}` = {v}" for k, v in config.items()))
+            lines.append(f"- {md(method)}: " + ", ".join(f"{code(k)} = {md(v)}" for k, v in config.items()))
     else:
         lines.append(f"- {NOT_RECORDED}")
-    lines += ["", "## Software", "", f"- git revision: `{card.get('git_revision', NOT_RECORDED)}`"]
+    lines += ["", "## Software", "", f"- git revision: {code(card.get('git_revision', NOT_RECORDED))}"]
     versions = card.get("versions")
-    lines += ([f"- {name} {version}" for name, version in versions.items()] if versions
+    lines += ([f"- {md(name)} {md(version)}" for name, version in versions.items()] if versions
               else [f"- packages: {NOT_RECORDED}"])
     return "\n".join(lines) + "\n"
 

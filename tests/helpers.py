@@ -65,7 +65,7 @@ def one_error_line(capsys) -> str:
 def trials_per_cell(url: str, name: str) -> dict[str, list]:
     """Per cell key of sweep `name`, its trials (attempts) in order."""
     cells: dict[str, list] = {}
-    for t in storage.load_study(storage.open_storage(url), name).get_trials():
+    for t in storage.load_study(storage.open_storage(url, read_only=True), name).get_trials():
         if "cell" in t.user_attrs:
             cells.setdefault(t.user_attrs["cell"]["key"], []).append(t)
     return cells
@@ -106,7 +106,9 @@ def per_seed(url: str, name: str) -> dict:
 def running_trials(url: str, name: str) -> list[optuna.trial.FrozenTrial]:
     """The RUNNING trials of a study that another process is creating and running (none yet: [])."""
     try:
-        study = storage.load_study(storage.open_storage(url), name)
+        # read-only: a worker the test froze (SIGSTOP) inside a write transaction holds the write
+        # lock, which a writable connection's BEGIN IMMEDIATE would wait on until it gives up
+        study = storage.load_study(storage.open_storage(url, read_only=True), name)
     except InputError:
         return []
     return study.get_trials(states=(TrialState.RUNNING,))

@@ -395,3 +395,41 @@ def test_paper_trials_is_refused_for_a_scale_that_tunes_nothing(tmp_path, capsys
     assert main(["paper", "--scale", "small", "--trials", "3", "--out", str(tmp_path / "out")]) == 2
     assert "tunes nothing" in one_error_line(capsys)
     assert not (tmp_path / "out").exists()
+
+
+# 7. damaged journals -------------------------------------------------------------------------------
+
+def _damage(path, kind):
+    lines = path.read_bytes().splitlines(keepends=True)
+    if kind == "bad line":
+        lines[1] = b"{not json\n"
+    elif kind == "random bytes":
+        lines.append(b"\xff\xfe\x00garbage\n")
+    elif kind == "unknown op code":
+        record = json.loads(lines[1])
+        record["op_code"] = 99
+        lines[1] = (json.dumps(record) + "\n").encode()
+    else:                                   # a write cut off
+        lines[-1] = lines[-1][:len(lines[-1]) // 2]
+    path.write_bytes(b"".join(lines))
+
+
+@pytest.mark.parametrize("kind, words", [("bad line", "line 2 is not JSON"), ("random bytes", "is not UTF-8"),
+                                         ("unknown op code", "op_code 99"), ("cut off", "was cut off")])
+def test_a_damaged_journal_is_one_error_line_and_is_not_written(tmp_path, capsys, kind, words):
+    path = tmp_path / "j.log"
+    url = f"journal:///{path}"
+    study = storage.create_study(storage.open_storage(url, create=True), "pi")
+    study.tell(study.ask(), 1.0)
+    _damage(path, kind)
+    damaged = path.read_bytes()
+    for args in (["study", "list"], ["study", "resume", "pi"]):
+        assert main([*args, "--storage", url]) == 2
+        assert words in one_error_line(capsys)
+    assert path.read_bytes() == damaged
+
+
+def test_study_list_keeps_sweeps_apart(tmp_path, a_study_db, capsys):
+    assert main(["study", "list", "--storage", a_study_db]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("pi  grid pi") and lines[1:] == ["and 1 sweep (s): see `sec-hpo sweep list`"]

@@ -96,11 +96,22 @@ def test_card_lists_budget_with_pruned_trials_seeds_incumbents_and_versions():
         "budget": {"study grid_sec": budget, "sweep": {"env_steps": 100_000, "cpu_hours": 2.0, "trials": {}}},
         "tuning_seeds": [0, 1, 2], "test_seeds": [100, 101],
         "incumbents": {"sec-ddpg": {"learning_rate": 3e-4}}, "versions": {"optuna": "5.1.0"}, "git_revision": "abc"})
-    assert "- `learning_rate`: log-uniform [1e-5, 1e-2]" in text
+    assert "- `learning_rate`: log-uniform \\[1e-5, 1e-2\\]" in text     # brackets escaped: text, not a link
     assert "| study grid_sec | 80500 | 1.62 | COMPLETE 1, FAIL 1, PRUNED 2 |" in text
     assert "| total | 180500 | 3.62 | |" in text
-    assert "- tuning seeds: 3: 0, 1, 2" in text and "- test seeds: 2: 100, 101" in text
+    assert "- tuning seeds: 3: 0-2" in text and "- test seeds: 2: 100-101" in text
     assert "- sec-ddpg: `learning_rate` = 0.0003" in text and "- optuna 5.1.0" in text
+
+
+def test_card_prints_seed_ranges_and_keeps_markup_in_names_as_text():
+    text = card.reproducibility_card({"tuning_seeds": [*range(1000), 5000, 5002, 5003],
+                                      "incumbents": {"<b>x</b>": {"lr": "*1*"}}, "budget": {
+                                          "study a|b <img src=x onerror=alert(1)>": {"env_steps": 1, "cpu_hours": 0.1,
+                                                                                      "trials": {}}}})
+    assert "- tuning seeds: 1003: 0-999, 5000, 5002-5003" in text
+    assert "- \\<b\\>x\\</b\\>: `lr` = \\*1\\*" in text
+    assert "| study a\\|b \\<img src=x onerror=alert(1)\\> | 1 |" in text
+    assert re.search(r"(?<!\\)[<>]", text) is None     # no unescaped HTML left
 
 
 def test_card_says_not_recorded_for_everything_absent():

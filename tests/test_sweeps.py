@@ -80,7 +80,9 @@ def test_kill_9_midway_then_resume_trains_only_the_missing_cells(reference, tmp_
     cells = trials_per_cell(url_of(tmp_path), "k")
     for key, number in before.items():
         assert [t.number for t in cells[key]] == [number]        # finished cells were not trained again
-    assert all(trials[-1].state == TrialState.COMPLETE for trials in cells.values()) and len(cells) == 8
+    unfinished = {key: (trials[-1].state.name, trials[-1].user_attrs.get("error")) for key, trials in cells.items()
+                  if trials[-1].state != TrialState.COMPLETE}
+    assert not unfinished and len(cells) == 8, unfinished
     assert per_seed(url_of(tmp_path), "k") == per_seed(url_of(ref_path), "ref")
 
 

@@ -143,7 +143,12 @@ def run_status(args: argparse.Namespace) -> int:
 def run_list(args: argparse.Namespace) -> int:
     from hpo.studies import results
     summaries = results.list_studies(storage_url=args.storage)
-    print("\n".join(summary.line() for summary in summaries) if summaries else "no studies")
+    studies = [summary for summary in summaries if summary.method != "sweep"]
+    sweeps = [summary.name for summary in summaries if summary.method == "sweep"]
+    print("\n".join(summary.line() for summary in studies) if studies else "no studies")
+    if sweeps:
+        print(f"and {len(sweeps)} sweep{'s' if len(sweeps) > 1 else ''} ({', '.join(sweeps[:5])}"
+              f"{', ...' if len(sweeps) > 5 else ''}): see `sec-hpo sweep list`")
     return 0
 
 

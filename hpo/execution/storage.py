@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import json
 import sqlite3
 import warnings
 from pathlib import Path
@@ -37,6 +38,7 @@ import sqlalchemy.event
 import sqlalchemy.exc
 from optuna.storages import BaseStorage
 from optuna.storages._heartbeat import BaseHeartbeat
+from optuna.storages.journal._storage import JournalOperation  # the op codes a journal line may hold
 from optuna.trial import FrozenTrial, TrialState
 from sqlalchemy.engine import make_url
 
@@ -65,6 +67,34 @@ class JournalFileStorage(optuna.storages.JournalStorage):
         self.url = f"journal:///{path}"
 
 
+def check_journal(path: Path) -> None:
+    """InputError naming the line when the journal file `path` is damaged: a line that is not
+    UTF-8 JSON of a known operation, or a last line cut off (a write that was killed; optuna
+    would append the next record to it). Checked before optuna reads or appends anything."""
+    known = {op.value for op in JournalOperation}
+    where = f"--storage: {path}"
+    with open(path, "rb") as journal:
+        number, line = 0, b""
+        for number, line in enumerate(journal, 1):
+            try:
+                record = json.loads(line.decode("utf-8"))
+            except UnicodeDecodeError as exc:
+                raise InputError(f"{where}: line {number} is not UTF-8 (byte {exc.start}): a damaged journal; "
+                                 "restore it from a copy") from None
+            except json.JSONDecodeError as exc:
+                cut = not line.endswith(b"\n")
+                raise InputError(f"{where}: line {number} " + ("was cut off (a killed write); remove that last line "
+                                 "or restore a copy" if cut else f"is not JSON ({exc.msg}): a damaged journal; "
+                                 "restore it from a copy")) from None
+            if not isinstance(record, dict) or record.get("op_code") not in known:
+                code = record.get("op_code") if isinstance(record, dict) else None
+                raise InputError(f"{where}: line {number} is not a journal operation (op_code {code!r}): a damaged "
+                                 "journal; restore it from a copy")
+        if number and not line.endswith(b"\n"):
+            raise InputError(f"{where}: line {number} was cut off (a killed write); remove that last line or "
+                             "restore a copy")
+
+
 def open_storage(url: str | None = None, *, create: bool = False, heartbeat_s: int | None = None,
                  grace_s: int | None = None, read_only: bool = False) -> RetryingRDBStorage | JournalFileStorage:
     """Open the storage at `url` (None = the default SQLite file in the working directory).
@@ -84,6 +114,8 @@ def open_storage(url: str | None = None, *, create: bool = False, heartbeat_s: i
             raise InputError(f"--storage: {path} is not a file")
     if make_url(url).get_backend_name() == "journal":
         check_writable(url)
+        if path.exists():
+            check_journal(path)
         return JournalFileStorage(path)
     engine_kwargs: dict[str, Any] = {}
     if path is not None:

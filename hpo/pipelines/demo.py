@@ -3,7 +3,8 @@
 1. the PI baselines on every grid test case (the numbers the paper's PI column is compared with);
 2. a tiny SEC-DDPG HPO study (studies/search/demo_grid_sec.yaml: a few trials, 2 worker processes);
 3. its best configuration as a run file, then a seed sweep of it: SEC-DDPG and DDPG on 3 fresh
-   seeds each (not the seeds the study tuned on), every agent on every grid test case;
+   seeds each (not the seeds the study tuned on), every agent on the steady-state and load-steps
+   test cases;
 4. the report of that sweep and the study: figures, tables, index.html.
 A second `demo` into the same folder resumes the study and the sweep instead of starting over.
 """
@@ -27,6 +28,9 @@ STUDY_FILE = experiment_file("search", "demo_grid_sec.yaml")
 STUDY_NAME = "demo_grid_sec"
 SWEEP_NAME = "demo_sweep"
 SWEEP_SEEDS = "100-102"         # the study's trials used seeds 0, 1, 2, ...
+# the short test cases: a cell of 2000 training steps spent ~95 % of its time scoring the
+# validation and HPO cases (1e5 steps each); `sec-hpo paper --scale small` scores every case
+SWEEP_TEST_CASES = ["steady-state", "load-steps"]
 
 
 def pi_baseline_table(out: Path) -> Path:
@@ -51,7 +55,8 @@ def run_study(out: Path) -> str:
 
 def run_sweep(out: Path, url: str) -> None:
     status = sweep_engine.run(source=f"study:{STUDY_NAME}#1", methods=["sec-ddpg", "ddpg"], seeds=SWEEP_SEEDS,
-                              workers=2, name=SWEEP_NAME, storage_url=url, root=out / "sweep")
+                              workers=2, name=SWEEP_NAME, storage_url=url, root=out / "sweep",
+                              test_cases=SWEEP_TEST_CASES)
     print(status.text())
 
 
@@ -63,7 +68,8 @@ def run(out: Path) -> Path:
     print("\n== 2/4 tiny SEC-DDPG HPO study (2 worker processes, SQLite)")
     url = run_study(out)
     best_file = study_results.best(STUDY_NAME, out=out / "best_config.yaml", storage_url=url)
-    print(f"\n== 3/4 seed sweep of the best configuration ({best_file}): SEC-DDPG and DDPG, seeds {SWEEP_SEEDS}")
+    print(f"\n== 3/4 seed sweep of the best configuration ({best_file}): SEC-DDPG and DDPG, seeds {SWEEP_SEEDS}, "
+          f"test cases {', '.join(SWEEP_TEST_CASES)}")
     run_sweep(out, url)
     print("\n== 4/4 report")
     index = build_report(SWEEP_NAME, out / "report", storage_url=url, study_name=STUDY_NAME)
