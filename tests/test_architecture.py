@@ -111,3 +111,29 @@ def test_reading_commands_import_no_torch_sb3_or_gem(tmp_path, argv):
             f"print('HEAVY', sorted(m for m in {HEAVY!r} if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert "HEAVY []" in out.stdout, out.stdout[-500:] + out.stderr[-500:]
+
+
+@pytest.fixture(scope="module")
+def stored(tmp_path_factory):
+    """A database with a PI study and a sweep, both created with their trials queued (nothing run)."""
+    from hpo.cli.main import main
+    from hpo.sweeps import engine as sweep_engine
+
+    from helpers import pi_study
+    work = tmp_path_factory.mktemp("stored")
+    url = f"sqlite:///{work / 'studies.db'}"
+    assert main(["study", "launch", str(pi_study(work / "pi.yaml", trials=2, workers=1)), "--create-only",
+                 "--storage", url]) == 0
+    sweep_engine.run(seeds="0-1", steps=100, name="s", storage_url=url, root=work / "runs", create_only=True)
+    return url
+
+
+@pytest.mark.parametrize("argv", [["study", "list"], ["study", "status", "pi"], ["study", "trials", "pi"],
+                                  ["sweep", "status", "s"], ["sweep", "status", "s", "--json"], ["sweep", "list"]])
+@pytest.mark.slow
+def test_reading_commands_on_a_real_database_import_no_torch_sb3_or_gem(stored, tmp_path, argv):
+    code = ("import sys\nfrom hpo.cli.main import main\n"
+            f"code = main({argv + ['--storage', stored]!r})\n"
+            f"print('CODE', code, 'HEAVY', sorted(m for m in {HEAVY!r} if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert "CODE 0 HEAVY []" in out.stdout, out.stdout[-500:] + out.stderr[-500:]
