@@ -79,6 +79,7 @@ def test_run_directory_files_are_read_only_when_they_are_regular_files_below_a_c
         _with_timeout(lambda: RunDirectory(tmp_path).read_curve())
 
 
+@pytest.mark.slow     # subprocesses of the CLI (a few seconds each): part of make test
 def test_a_fifo_run_record_is_one_error_line_not_a_hang(tmp_path):
     os.mkfifo(tmp_path / "config.json")
     done = cli("evaluate", "--agent", str(tmp_path), "--testcase", "steady-state", cwd=tmp_path)
@@ -293,6 +294,7 @@ def a_study_db(tmp_path):
     return url_of(tmp_path)
 
 
+@pytest.mark.slow     # subprocesses of the CLI (a few seconds each): part of make test
 @pytest.mark.parametrize("args", [["study", "list"], ["study", "status", "pi"], ["study", "trials", "pi"],
                                   ["sweep", "status", "s", "--json"]])
 def test_a_closed_pipe_ends_the_command_quietly(tmp_path, a_study_db, args):
@@ -304,6 +306,7 @@ def test_a_closed_pipe_ends_the_command_quietly(tmp_path, a_study_db, args):
     assert reader.returncode in (0, 141) and err == b"", err.decode()
 
 
+@pytest.mark.slow     # subprocesses of the CLI (a few seconds each): part of make test
 @pytest.mark.skipif(not os.path.exists("/dev/full"), reason="a system without /dev/full")
 def test_a_full_disk_is_one_error_line(tmp_path, a_study_db):
     with open("/dev/full", "w") as full:

@@ -113,7 +113,7 @@ def test_every_figure_and_table_is_written_and_shown_with_a_caption(stored):
     # the best agents re-evaluated from their models score what the sweep stored
     assert text.count("mean rewards equal the stored ones") == 2
     card = (stored.out / "card.md").read_text()
-    assert "test seeds: 3: 0, 1, 2" in card and "tuning seeds: none" in card
+    assert "test seeds: 3: 0-2" in card and "tuning seeds: none" in card
     assert "| sweep tiny | 1200 |" in card  # 2 methods x 2 done seeds x 300 steps; the failed cells trained nothing
 
 

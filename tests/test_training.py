@@ -232,7 +232,7 @@ def test_cli_train_then_evaluate_the_agent(tmp_path, capsys):
     (["--method", "ddpg", "--set", "penalty_p=1"],
      "penalty_p is a SEC hyperparameter; it does not exist for method ddpg"),
     (["--config", "/does/not/exist.yaml"], "/does/not/exist.yaml: no such file"),
-    (["--steps", "0"], "steps = 0 must be an integer >= 1"),
+    (["--steps", "0"], "steps = 0 must be an integer in [1, 1e+09]"),
     (["--seed", "4294967296"], "--seed = 4294967296 must be an integer in [0, 4294967295]"),
     (["--seed", "-1"], "--seed = -1 must be an integer in [0, 4294967295]"),
     (["--device", "quantum"], "device = 'quantum' is not allowed; use cpu, cuda or cuda:N"),

@@ -69,8 +69,11 @@ def test_the_tuning_stage_killed_mid_study_and_resumed_ends_with_the_uninterrupt
     while time.monotonic() < deadline:      # mid-study: one trial finished, the next one running
         time.sleep(0.2)
         if (tmp_path / "again" / "sec_hpo.db").exists() and storage.study_exists(url, name):
-            states = [t.state for t in storage.load_study(storage.open_storage(url), name).get_trials()]
-            if TrialState.COMPLETE in states and TrialState.RUNNING in states:
+            trials = storage.load_study(storage.open_storage(url, read_only=True), name).get_trials()
+            # the running trial has drawn all its parameters: one killed before keeps only those it
+            # drew, and its retry draws the rest again (not what the uninterrupted run drew)
+            if any(t.state == TrialState.COMPLETE for t in trials) and any(
+                    t.state == TrialState.RUNNING and len(t.params) == 4 for t in trials):
                 break
     else:
         pytest.fail("the study never had a finished and a running trial")

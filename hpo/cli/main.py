@@ -72,22 +72,22 @@ def main(argv: list[str] | None = None) -> int:
             code = int(args.func(args) or 0)
             sys.stdout.flush()     # here, not at exit: a full disk or a closed pipe is reported below
             return code
-    except BrokenPipeError:
-        # `sec-hpo study list | head`: the reader is gone; say nothing more and exit as a shell would
-        _silence_stdout()
-        return 128 + signal.SIGPIPE.value
-    except OSError as exc:
-        if exc.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EIO) or exc.filename is not None:
-            raise
-        _silence_stdout()
-        error(f"cannot write the output: {exc.strerror}")
-        return 1
     except InputError as exc:
         error(str(exc))
         return 2
     except FileNotFoundError as exc:
         error(f"{exc.filename or exc}: no such file")
         return 2
+    except BrokenPipeError:
+        # `sec-hpo study list | head`: the reader is gone; say nothing more and exit as a shell would
+        _silence_stdout()
+        return 128 + signal.SIGPIPE.value
+    except OSError as exc:      # after FileNotFoundError, an OSError too
+        if exc.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EIO) or exc.filename is not None:
+            raise
+        _silence_stdout()
+        error(f"cannot write the output: {exc.strerror}")
+        return 1
     except FloatingPointError as exc:
         # a controller or agent that diverges is not bad input, but it is one line, not a traceback
         error(f"diverged: {exc}")
