@@ -11,7 +11,10 @@ is the median over them (a shared machine's slow spells then hit all alike). For
 in its gradient steps against
 the FLOP/s of a large matrix multiply on this core (the matmul peak it could reach).
 
-    python -m bench.bench_batched [--ks 1 8 32] [--steps 400] [--big-steps 60] [--rounds 2]
+    python -m bench.bench_batched [--benchmark grid|drive] [--ks 1 8 32] [--steps 400] [--big-steps 60] [--rounds 2]
+
+The drive (`--benchmark drive`) trains on its exact vector plant in both (SB3 one DriveEnv, the
+engine one VectorDriveEnv of K envs).
 """
 from __future__ import annotations
 
@@ -30,16 +33,18 @@ from hpo.agents.callbacks import DivergenceGuard, SecSchedule, find_sec_wrapper
 
 WARMUP = 150   # env steps: past learning_starts (100), so updates run in every timed step
 CRITICS = {"2x64": (2, 64), "4x295": (4, 295)}
+BENCHMARK = {"name": "grid"}   # set by --benchmark
 
 
 def run_spec(critic: tuple[int, int], steps: int) -> schema.RunSpec:
     layers, neurons = critic
-    return schema.RunSpec("grid", "sec-ddpg", "ddpg", steps, {"critic_layers": layers, "critic_neurons": neurons})
+    return schema.RunSpec(BENCHMARK["name"], "sec-ddpg", "ddpg", steps,
+                          {"critic_layers": layers, "critic_neurons": neurons})
 
 
 def sb3_rate(critic: tuple[int, int], steps: int) -> float:
     spec = run_spec(critic, WARMUP + steps)
-    env = DivergenceGuard(build.make_training_env("grid", spec.config, spec.method, spec.steps))
+    env = DivergenceGuard(build.make_training_env(spec.benchmark, spec.config, spec.method, spec.steps))
     model = build.build_model(spec.config, env, algo="ddpg", seed=0, total_steps=spec.steps)
     schedule = SecSchedule(find_sec_wrapper(env))
     model.learn(WARMUP, callback=schedule)
@@ -62,9 +67,9 @@ def matmul_share(k: int, reps: int = 5) -> tuple[float, float]:
     spec = run_spec(CRITICS["4x295"], 10_000)
     learner = batched_learner.BatchedTD3([batched_training.build_sb3_model(spec, s, "cpu") for s in range(k)],
                                          spec.config)
-    batch = spec.config["batch_size"]
-    obs, next_obs = torch.randn(k, batch, 33), torch.randn(k, batch, 33)
-    actions = torch.rand(k, batch, 6) * 2 - 1
+    batch, obs_dim, action_dim = spec.config["batch_size"], learner.actor.in_features, learner.actor.out_features
+    obs, next_obs = torch.randn(k, batch, obs_dim), torch.randn(k, batch, obs_dim)
+    actions = torch.rand(k, batch, action_dim) * 2 - 1
     data = (obs, actions, next_obs, torch.zeros(k, batch, 1), torch.randn(k, batch, 1) * 0.01)
     learner.update(*data)
     with FlopCounterMode(display=False) as counter:
@@ -94,13 +99,15 @@ def cpu_name() -> str:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m bench.bench_batched", description=__doc__.splitlines()[0])
+    parser.add_argument("--benchmark", choices=("grid", "drive"), default="grid", help="the benchmark trained")
     parser.add_argument("--ks", type=int, nargs="+", default=[1, 8, 32], help="batch sizes K of the engine")
     parser.add_argument("--steps", type=int, default=400, help="timed env steps per agent, critic 2x64")
     parser.add_argument("--big-steps", type=int, default=60, help="timed env steps per agent, critic 4x295")
     parser.add_argument("--rounds", type=int, default=2, help="turns of SB3 and the engine; rates are medians")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    print(f"SEC-DDPG training, paper config, 1 torch thread, {cpu_name()}, "
+    BENCHMARK["name"] = args.benchmark
+    print(f"SEC-DDPG training on the {args.benchmark}, paper config, 1 torch thread, {cpu_name()}, "
           f"torch {torch.__version__}; env steps per CPU second (K agents: K x steps)")
     print(f"  {'critic':<7} {'SB3':>8} " + " ".join(f"{f'K={k}':>16}" for k in args.ks))
     for name, critic in CRITICS.items():

@@ -51,6 +51,9 @@ class Benchmark:
     test_cases: Mapping[str, str | Callable[..., TestCase]]
     option_test_cases: Mapping[str, str | Callable[..., TestCase]] = {}
     baseline_gains: type | None = None      # dataclass of the baseline's tunable gains
+    # "module:Class" of the plant env batched over K envs of one configuration (the batched and
+    # population engines and batched scoring step it); None: the benchmark is stepped one env at a time
+    vector_env: str | None = None
 
     def make_plant_env(self, *, episode_steps: int, reward_gamma: float = 0.0, training: bool = True,
                        **plant_kwargs) -> gym.Env:
@@ -60,6 +63,13 @@ class Benchmark:
     def make_baseline(self, gains: Any = None) -> Callable:
         """The baseline controller with `gains` (a `baseline_gains` instance; None = the paper's)."""
         raise NotImplementedError
+
+    def make_vector_env(self, envs: list) -> Any:
+        """`envs` (plant envs of one configuration, from make_plant_env or a test case) as one
+        batch: the `vector_env` class over them; InputError if the benchmark has none."""
+        if self.vector_env is None:
+            raise InputError(f"benchmark {self.name!r} has no batched plant env: it steps one env at a time")
+        return resolve(self.vector_env)(envs)
 
     def baseline(self) -> Callable:
         """The baseline controller with the paper's gains."""

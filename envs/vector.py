@@ -14,8 +14,8 @@ infos`, `step(actions) -> obs, rewards, terminations, truncations, infos`, infos
 arrays) without autoreset: the episodes of one batch have the same length, so they all end at
 the same step and the caller resets them together.
 
-The drive's batched env is envs.drive.vector.VectorDriveEnv (the exact plant); the batched
-trainer does not take the drive yet.
+The drive's batched env is envs.drive.vector.VectorDriveEnv (the exact plant); the wrappers here
+take either (each benchmark names its batched env: envs.benchmark.Benchmark.vector_env).
 """
 from __future__ import annotations
 
@@ -223,7 +223,7 @@ class VectorTrackingFeatures:
         return features
 
 
-def wrap_for_agent(venv: VectorGridEnv, *, past_measurements: int, sec: SecConfig | None):
+def wrap_for_agent(venv, *, past_measurements: int, sec: SecConfig | None):
     """The batched envs.agent_env.wrap_for_agent: SEC (if `sec` is given) under the features."""
     if sec is not None:
         venv = VectorSecWrapper(venv, sec)

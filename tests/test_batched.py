@@ -49,10 +49,10 @@ def tiny_spec(method="sec-ddpg", steps=600, **config):
     return schema.RunSpec("grid", method, "ddpg", steps, {**TINY, **config})
 
 
-def assert_same_curve(actual, expected):
+def assert_same_curve(actual, expected, rtol=1e-6):
     assert list(actual.columns) == list(expected.columns) and len(actual) == len(expected)
     np.testing.assert_allclose(actual[SEEDED_COLUMNS].to_numpy(float), expected[SEEDED_COLUMNS].to_numpy(float),
-                               rtol=1e-6, atol=1e-9)
+                               rtol=rtol, atol=1e-9)
     # NaN before the first update and after each of SB3's log dumps, at the same rows
     np.testing.assert_allclose(actual[LOSS_COLUMNS].to_numpy(float), expected[LOSS_COLUMNS].to_numpy(float),
                                **FLOAT32)
@@ -219,18 +219,22 @@ def test_engine_updates_match_sb3_ddpg():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("method, algo", [("sec-ddpg", "ddpg"), ("ddpg", "ddpg"), ("sec-ddpg", "td3")])
-def test_engine_training_reproduces_sb3_training(method, algo):
+@pytest.mark.parametrize("benchmark, method, algo", [("grid", "sec-ddpg", "ddpg"), ("grid", "ddpg", "ddpg"),
+                                                     ("grid", "sec-ddpg", "td3"), ("drive", "sec-ddpg", "ddpg"),
+                                                     ("drive", "ddpg", "td3")])
+def test_engine_training_reproduces_sb3_training(benchmark, method, algo):
     """The whole loop with K = 1 (warm-up, OU noise, truncation, lr and SEC schedules, TD3's
     twin critics, delay and target noise): 600 steps, 500 gradient steps, against
-    hpo.agents.training.train with the same seed."""
-    spec = schema.RunSpec("grid", method, algo, 600, dict(TINY))
+    hpo.agents.training.train with the same seed (the drive: SB3 on DriveEnv's default plant)."""
+    spec = schema.RunSpec(benchmark, method, algo, 600, dict(TINY))
     reference = train(spec, seed=3, progress=False)
     engine = batched_training.fit_batched(spec, [3])
     assert_same_parameters(reference.model.policy.state_dict(), engine.learner.policy_state_dict(0))
     curve = engine.curves.frame(0)
     assert len(curve) == 6 and curve["critic_loss"].notna().any()
-    assert_same_curve(curve, reference.curve)
+    # the drive's episode sums are float32 actions' round-off apart (the networks' products are
+    # other kernels than SB3's): measured 1.3e-6 relative on its SEC penalty after 500 updates
+    assert_same_curve(curve, reference.curve, rtol=1e-6 if benchmark == "grid" else 1e-5)
 
 
 # a small but real configuration: odd widths everywhere (33 observations, 6 actions, a 25-wide
@@ -263,15 +267,17 @@ def assert_identical_agents(alone: batched_training.BatchedTraining, k_alone: in
 
 
 @pytest.mark.slow
-def test_a_seed_trained_alone_is_bit_for_bit_the_seed_trained_in_a_batch():
+@pytest.mark.parametrize("benchmark, batch", [("grid", [5, 6, 7]), ("drive", [7, 4, 5, 6])])
+def test_a_seed_trained_alone_is_bit_for_bit_the_seed_trained_in_a_batch(benchmark, batch):
     """5000 env steps (4900 gradient steps): training amplifies a last-bit difference of one
-    product into visibly different agents well before that (0.65 apart with unpadded widths)."""
-    spec = schema.RunSpec("grid", "sec-ddpg", "ddpg", 5000, dict(INVARIANCE))
+    product into visibly different agents well before that (0.65 apart with unpadded widths).
+    The drive's observation (20 features with SEC) and actions (4) are odd widths too."""
+    spec = schema.RunSpec(benchmark, "sec-ddpg", "ddpg", 5000, dict(INVARIANCE))
     alone = batched_training.fit_batched(spec, [7])
-    together = batched_training.fit_batched(spec, [5, 6, 7])
-    assert_identical_agents(alone, 0, together, 2)
+    together = batched_training.fit_batched(spec, batch)
+    assert_identical_agents(alone, 0, together, batch.index(7))
     # and the seeds of a batch are different agents
-    first, third = together.learner.policy_state_dict(0), together.learner.policy_state_dict(2)
+    first, third = together.learner.policy_state_dict(0), together.learner.policy_state_dict(1)
     assert not torch.allclose(first["actor.mu.0.weight"], third["actor.mu.0.weight"])
 
 
@@ -330,8 +336,6 @@ def test_nothing_is_written_for_refused_input(tmp_path, batch_runs):
     with pytest.raises(InputError, match="already holds a training run"):
         batched_training.train_batched(spec, [5, 6], paths[0].parent, progress=False)
     assert not (paths[0].parent / "grid-sec-ddpg-ddpg-seed6").exists()
-    with pytest.raises(InputError, match="grid only"):
-        batched_training.train_batched(schema.RunSpec("drive", "sec-ddpg", "ddpg", 100), [0], tmp_path)
     with pytest.raises(InputError, match="ddpg, td3 only"):
         batched_training.train_batched(schema.RunSpec("grid", "sec-ddpg", "sac", 100), [0], tmp_path)
     with pytest.raises(InputError, match="distinct"):
@@ -341,11 +345,19 @@ def test_nothing_is_written_for_refused_input(tmp_path, batch_runs):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.fixture(scope="module")
+def drive_batch_runs(tmp_path_factory):
+    spec = schema.RunSpec("drive", "sec-ddpg", "ddpg", 400, dict(TINY))
+    return spec, batched_training.train_batched(spec, [0, 5], tmp_path_factory.mktemp("drive"), progress=False)
+
+
 @pytest.mark.slow
-def test_batched_evaluation_equals_sequential_on_the_hpo_objective_set(batch_runs):
-    spec, paths = batch_runs
+@pytest.mark.parametrize("benchmark, case", [("grid", "hpo"), ("drive", "hpo"), ("drive", "steady-state"),
+                                             ("drive", "reference-changes")])
+def test_batched_evaluation_equals_sequential(benchmark, case, request):
+    spec, paths = request.getfixturevalue("batch_runs" if benchmark == "grid" else "drive_batch_runs")
     agent = evaluation.load_agent(paths[0])
-    test_case = get_test_case("grid", "hpo")
+    test_case = get_test_case(benchmark, case)
     sequential = evaluation.evaluate_model(agent.model, agent.record, test_case)
     together = batched_evaluation.evaluate_batched(agent.model, agent.record, test_case)
     assert together.mean_reward == pytest.approx(sequential.mean_reward, abs=1e-9, rel=0)
@@ -354,6 +366,16 @@ def test_batched_evaluation_equals_sequential_on_the_hpo_objective_set(batch_run
     assert together.offset.keys() == sequential.offset.keys()
     for axis, offset in sequential.offset.items():
         assert together.offset[axis] == pytest.approx(offset, abs=1e-9, rel=0), axis
+    assert together.window_rewards.keys() == sequential.window_rewards.keys()
+    for name, value in sequential.window_rewards.items():
+        assert together.window_rewards[name] == pytest.approx(value, abs=1e-9, rel=0), name
+
+
+def test_batched_evaluation_refuses_the_gem_plant():
+    """GEM steps one env at a time: a drive test case on plant=gem is no batch (sequential scoring runs it)."""
+    with pytest.raises(InputError, match="plant='vector'"):
+        batched_evaluation.evaluate_batched(None, schema.RunSpec("drive", "sec-ddpg", "ddpg", 100, dict(TINY)),
+                                            get_test_case("drive", "steady-state", plant="gem"))
 
 
 # --- sec-hpo train --engine batched -------------------------------------------------------------------
@@ -382,7 +404,7 @@ def test_cli_trains_the_seeds_as_one_batch_into_one_run_directory_each(tmp_path,
     (["--engine", "batched", "--eval-every", "100", "--eval-testcase", "steady-state"], "--eval-every is not"),
     (["--engine", "batched", "--seeds", "3-1"], "--seeds 3-1: the range is empty"),
     (["--engine", "batched", "--seed", "1", "--seeds", "1-2"], "--seed and --seeds"),
-    (["--engine", "batched", "--benchmark", "drive"], "trains benchmark grid only"),
+    (["--engine", "batched", "--algo", "sac"], "trains algo ddpg, td3 only"),
     (["--engine", "batched", "--device", "quantum"], "device = 'quantum' is not allowed"),
     (["--seeds", "0-3"], "--seeds goes with --engine batched"),
 ])

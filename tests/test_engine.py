@@ -69,6 +69,19 @@ def two_sweeps(tmp_path_factory):
 
 # --- sweeps ---------------------------------------------------------------------------------------
 
+def test_a_batched_drive_sweep_equals_the_sb3_sweep(tmp_path):
+    """The drive on its vector plant: each seed's cell the sb3 engine's, every test case."""
+    path = tmp_path / "drive.yaml"
+    path.write_text(yaml.safe_dump({"benchmark": "drive", "method": "sec-ddpg", "steps": 300, "config": TINY}))
+    for engine in ("sb3", "batched"):
+        sweep_engine.run(source=str(path), methods=["sec-ddpg"], seeds="0-1", workers=1, name=engine,
+                         test_cases=["steady-state", "reference-changes"], storage_url=url_of(tmp_path),
+                         root=tmp_path / engine, progress=False, engine=engine)
+    reference, together = metrics(tmp_path, "sb3"), metrics(tmp_path, "batched")
+    assert len(reference) == 2
+    assert_same_metrics(together, reference)
+
+
 def test_a_batched_sweep_equals_the_sb3_sweep(two_sweeps):
     tmp_path = two_sweeps
     reference, together = metrics(tmp_path, "sb3"), metrics(tmp_path, "bat")
@@ -187,9 +200,10 @@ def one_trial(tmp_path: Path, path: Path, name: str):
     return study.get_trials()[0]
 
 
-def test_a_batched_study_trial_stores_the_sb3_engines_per_seed_values(tmp_path):
-    reference = one_trial(tmp_path, agent_study(tmp_path, "sb3"), "sb3")
-    together = one_trial(tmp_path, agent_study(tmp_path, "batched"), "batched")
+@pytest.mark.parametrize("benchmark", ["grid", "drive"])
+def test_a_batched_study_trial_stores_the_sb3_engines_per_seed_values(tmp_path, benchmark):
+    reference = one_trial(tmp_path, agent_study(tmp_path, "sb3", benchmark=benchmark), "sb3")
+    together = one_trial(tmp_path, agent_study(tmp_path, "batched", benchmark=benchmark), "batched")
     assert reference.state == together.state == TrialState.COMPLETE
     assert together.user_attrs["seeds"] == reference.user_attrs["seeds"] and len(reference.user_attrs["seeds"]) == 3
     for attr in ("seed_mean_reward", "seed_mean_reward_noise_free", "seed_rms_error"):
@@ -283,7 +297,6 @@ def test_a_bad_device_is_refused_in_one_line_before_anything_is_written(tmp_path
 @pytest.mark.parametrize("extra, message", [
     ({"evaluations": 2}, "evaluations = 2: engine batched trains to the end without intermediate evaluations"),
     ({"pruner": {"name": "wilcoxon"}}, "pruner.name = wilcoxon stops a trial between seeds"),
-    ({"benchmark": "drive"}, "the batched engine trains benchmark grid only, got 'drive'"),
     ({"algo": "sac"}, "the batched engine trains algo ddpg, td3 only, got 'sac'"),
     ({"engine": "jax"}, "engine = 'jax' is not allowed"),
 ])
@@ -300,7 +313,6 @@ def test_a_study_the_engine_cannot_run_is_refused_in_one_line(tmp_path, capsys, 
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--benchmark", "drive", "--config", "paper", "--steps", "100"], "the batched engine trains benchmark grid only"),
     (["--executor", "dask"], "--executor dask: engine batched trains a batch of cells in one worker process"),
     (["--batch-size", "0"], "--batch-size = 0 must be an integer in [1, 4096]"),
 ])

@@ -195,14 +195,17 @@ def test_a_member_skips_the_layers_it_lacks_exactly():
 
 # --- training ---------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("method, algo", [("sec-ddpg", "ddpg"), ("ddpg", "ddpg"), ("sec-ddpg", "td3")])
-def test_a_population_of_one_is_the_batched_engines_agent(method, algo):
+@pytest.mark.parametrize("benchmark, method, algo", [("grid", "sec-ddpg", "ddpg"), ("grid", "ddpg", "ddpg"),
+                                                     ("grid", "sec-ddpg", "td3"), ("drive", "sec-ddpg", "ddpg")])
+def test_a_population_of_one_is_the_batched_engines_agent(benchmark, method, algo):
     """600 steps, 500 gradient steps: the same agent as fit_batched (and so SB3) within FLOAT32."""
-    spec = schema.RunSpec("grid", method, algo, 600, dict(TINY))
+    spec = schema.RunSpec(benchmark, method, algo, 600, dict(TINY))
     population = fit_population([Member(spec, 3)])
     engine = batched_training.fit_batched(spec, [3])
     assert_same_parameters(engine.learner.policy_state_dict(0), population.policy_state_dict(0))
-    assert_same_curve(population.members[0].curves.frame(0), engine.curves.frame(0))
+    # the drive's SEC penalty sums: float32 round-off (see test_batched's SB3 test), 2e-6 relative
+    assert_same_curve(population.members[0].curves.frame(0), engine.curves.frame(0),
+                      rtol=1e-6 if benchmark == "grid" else 1e-5)
 
 
 def spec(method, steps, **config):

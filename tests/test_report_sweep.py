@@ -229,10 +229,14 @@ def test_a_bad_scale_file_is_one_line_naming_the_field(tmp_path, monkeypatch, ca
 def test_paper_passes_its_engine_to_the_sweeps_and_refuses_what_the_engine_cannot_train(tmp_path, monkeypatch,
                                                                                        capsys):
     out = tmp_path / "out"
-    assert cli.main(["paper", "--scale", "demo", "--benchmark", "both", "--engine", "batched", "--out", str(out)]) == 2
+    # a benchmark the engine could not train (as the drive was before it had a batched plant) is
+    # refused before the grid's sweep trains anything
+    monkeypatch.setattr(schema, "BATCHED_BENCHMARKS", ("grid",))
+    assert cli.main(["paper", "--scale", "small", "--benchmark", "both", "--engine", "batched", "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "batched engine trains benchmark grid only, got 'drive'" in err and len(err.strip().splitlines()) == 1
-    assert not out.exists()     # refused before the grid's sweep trained anything
+    assert not out.exists()
+    monkeypatch.undo()
 
     seen = {}
 

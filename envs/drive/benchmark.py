@@ -16,6 +16,7 @@ class DriveBenchmark(Benchmark):
         "reference-changes": "envs.drive.cases:reference_changes",
         "hpo": "envs.drive.cases:hpo_objective",
     }
+    vector_env = "envs.drive.vector:VectorDriveEnv"   # the vector plant's envs only (not plant="gem")
 
     def make_plant_env(self, *, episode_steps: int, reward_gamma: float = 0.0, training: bool = True,
                        **plant_kwargs):

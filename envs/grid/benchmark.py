@@ -20,6 +20,7 @@ class GridBenchmark(Benchmark):
         "hpo": "envs.grid.cases:hpo_objective",
     }
     option_test_cases = {"profile": "envs.grid.cases:user_profile"}
+    vector_env = "envs.vector:VectorGridEnv"
 
     @property
     def baseline_gains(self) -> type[GridPIGains]:

@@ -30,7 +30,7 @@ ALGOS = ("ddpg", "td3", "sac")
 # computation (hpo.agents.batched, no checkpoints or periodic evaluation), for these benchmarks
 # and algorithms only
 ENGINES = ("sb3", "batched")
-BATCHED_BENCHMARKS = ("grid",)
+BATCHED_BENCHMARKS = ("grid", "drive")   # those whose Benchmark has a vector_env
 BATCHED_ALGOS = ("ddpg", "td3")
 BOTH = frozenset(METHODS)
 SEC_ONLY = frozenset({"sec-ddpg"})

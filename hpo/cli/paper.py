@@ -27,7 +27,7 @@ def register(subparsers) -> None:
     paper.add_argument("--trials", type=int, metavar="N", help="with a scale that tunes (equal): finished trials "
                        "per study, the same for every method (default: each study file's own); a second call "
                        "with a larger N continues the studies")
-    paper.add_argument("--engine", choices=ENGINES, help="the sweeps' training engine: sb3, or batched (grid only: "
+    paper.add_argument("--engine", choices=ENGINES, help="the sweeps' training engine: sb3, or batched ("
                        "up to --batch-size seeds of a method as one batch, see `sweep run --help`); default: as "
                        "stored, a new sweep sb3")
     paper.add_argument("--batch-size", type=int, metavar="K", help="with --engine batched: seeds per batch at most "

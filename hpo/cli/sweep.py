@@ -73,7 +73,7 @@ def register(subparsers) -> None:
         add_executor_options(sub)
         sub.add_argument("--engine", choices=ENGINES, help="sb3: one stable-baselines3 agent per cell; batched: "
                          "a worker trains up to --batch-size cells of one configuration and method as one batch "
-                         "(grid, ddpg/td3, local executor); the sweep keeps it for later calls and workers; None: the "
+                         "(ddpg/td3, local executor); the sweep keeps it for later calls and workers; None: the "
                          "sweep's (a new sweep: sb3)")
         sub.add_argument("--batch-size", type=int, metavar="K", help="with --engine batched: cells per batch at "
                          "most; None: the sweep's (a new sweep: 8)")

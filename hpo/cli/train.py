@@ -29,7 +29,7 @@ def register(subparsers) -> None:
                                                  "(default: the file's, else 0)")
     parser.add_argument("--engine", choices=ENGINES, default="sb3",
                         help="sb3: one agent with stable-baselines3 (default); batched: the seeds of --seeds "
-                             "as one batched computation, the same algorithm (grid benchmark, ddpg/td3, "
+                             "as one batched computation, the same algorithm (grid or drive, ddpg/td3, "
                              "no checkpoints)")
     parser.add_argument("--seeds", metavar="SEEDS",
                         help="with --engine batched: the seeds of the batch, e.g. 0-7 or 0,3,5-7; --out is "

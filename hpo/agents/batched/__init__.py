@@ -36,7 +36,8 @@ parameters is seed k's own.
 Each seed ends as a normal run directory (hpo.agents.rundir.RunDirectory: config.json, curve.csv,
 model.zip, status.json with engine "batched" and the batch's seeds) holding a normal SB3 model,
 so `sec-hpo evaluate --agent DIR` works.
-The grid benchmark only (its plant is batched: envs.vector); DDPG and TD3; no checkpoints.
+The grid and the drive (the benchmarks with a batched plant env: envs.vector, envs.drive.vector);
+DDPG and TD3; no checkpoints.
 
 The package, by job: `networks` (StackedMLP, the stacked layers and their written-out backward),
 `learner` (noise, replay, BatchedTD3's update), `training` (the loop, curves, run directories),

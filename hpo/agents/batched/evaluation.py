@@ -8,6 +8,7 @@ from torch import nn
 
 from envs import vector
 from envs.errors import InputError
+from envs.registry import get_benchmark
 from envs.testcases import TestCase, TestResult, control_metrics
 from hpo.agents import build, schema
 from hpo.agents.rundir import RunRecord
@@ -19,16 +20,16 @@ def evaluate_batched(model: OffPolicyAlgorithm, record_or_spec: RunRecord | sche
     """hpo.agents.evaluation.evaluate_model with the test case's episodes run as one batch (DDPG/TD3).
 
     The episodes' plant envs come from the test case itself (make_env, one per episode seed) and
-    are stepped by VectorGridEnv under the agent's batched stack (SEC without penalties, the
+    are stepped by the benchmark's vector env under the agent's batched stack (SEC without penalties, the
     trained xi); the metrics are those TestCase.run computes. The episodes of a test case have
-    one length (VectorGridEnv's lockstep).
+    one length (the vector envs' lockstep).
     """
     spec = record_or_spec.spec if isinstance(record_or_spec, RunRecord) else record_or_spec
     if test_case.benchmark not in BATCHED_BENCHMARKS:
         raise InputError(f"batched evaluation runs benchmark {', '.join(BATCHED_BENCHMARKS)} only, "
                          f"got {test_case.benchmark!r}")
     seeds = [int(seed) for seed in test_case.episode_seeds]
-    plants = vector.VectorGridEnv([test_case.make_env() for _ in seeds])
+    plants = get_benchmark(test_case.benchmark).make_vector_env([test_case.make_env() for _ in seeds])
     venv = vector.wrap_for_agent(plants, past_measurements=spec.config["past_measurements"],
                                  sec=build.sec_config(spec.config, spec.method, total_steps=0))
     obs, _ = venv.reset(seed=seeds)

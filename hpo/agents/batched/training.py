@@ -45,11 +45,12 @@ def check_batch(spec: schema.RunSpec, seeds: Sequence[int]) -> list[int]:
 
 
 def make_vector_training_env(spec: schema.RunSpec, num_seeds: int):
-    """The batched build.make_training_env: K grid envs, SEC (sec-ddpg), features."""
+    """The batched build.make_training_env: K plant envs as the benchmark's vector env, SEC
+    (sec-ddpg), features."""
     config, benchmark = spec.config, get_benchmark(spec.benchmark)
     plants = [benchmark.make_plant_env(episode_steps=config["episode_steps"], reward_gamma=config["gamma"])
               for _ in range(num_seeds)]
-    return vector.wrap_for_agent(vector.VectorGridEnv(plants), past_measurements=config["past_measurements"],
+    return vector.wrap_for_agent(benchmark.make_vector_env(plants), past_measurements=config["past_measurements"],
                                  sec=build.sec_config(config, spec.method, spec.steps))
 
 
