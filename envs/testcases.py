@@ -211,10 +211,20 @@ class TestCase:
             lengths.append(step)
         bar.close()
         frame = sink.close() if sink is not None else None
+        rewards, noise_free = np.frombuffer(rewards), np.frombuffer(noise_free)
+        return self.result(rewards, noise_free, np.frombuffer(errors).reshape(len(rewards), -1), lengths,
+                           measurement_noise=bool(plant.has_measurement_noise),
+                           trace=frame if trace is True else None)
+
+    def result(self, rewards: np.ndarray, noise_free: np.ndarray, errors: np.ndarray, lengths: Sequence[int], *,
+               measurement_noise: bool, trace: pd.DataFrame | None = None) -> TestResult:
+        """The metrics of the test case's episodes, laid out one after another: `rewards` and
+        `noise_free` (steps,), `errors` (steps, axes), `lengths` the episodes' steps. (`run`'s
+        last part; a batched rollout that lays its episodes out alike gets the same floats.)"""
         bounds = np.cumsum([0, *lengths])
         per_episode = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
-        rewards, noise_free = np.frombuffer(rewards), np.frombuffer(noise_free)
-        errors = np.frombuffer(errors).reshape(len(rewards), -1)
+        rewards, noise_free = np.ascontiguousarray(rewards, dtype=float), np.ascontiguousarray(noise_free, dtype=float)
+        errors = np.ascontiguousarray(errors, dtype=float)
         windows = {name: float(rewards[per_episode[0]][a:b].mean()) for name, (a, b) in self.windows.items()}
         rms_error, offset = control_metrics([errors[e] for e in per_episode], self.metric, self.tracked_axes)
         return TestResult(
@@ -225,8 +235,8 @@ class TestCase:
             offset=offset,
             steps=len(rewards),
             window_rewards=windows,
-            trace=frame if trace is True else None,
-            measurement_noise=bool(plant.has_measurement_noise),
+            trace=trace,
+            measurement_noise=measurement_noise,
         )
 
 

@@ -87,12 +87,11 @@ def test_vector_env_equals_k_single_envs_fed_the_same_actions(sec):
             venv.set_training_step(episode * steps + t)
             results = [env.step(a) for env, a in zip(singles, actions)]
             obs, rewards, terminated, truncated, info = venv.step(actions)
-            # the batched ZOH coefficients come from numpy, the single env's from cmath: ~1e-15 apart
-            np.testing.assert_allclose(obs, np.stack([r[0] for r in results]), rtol=1e-6, atol=1e-7)
-            np.testing.assert_allclose(rewards, [r[1] for r in results], rtol=1e-12, atol=1e-14)
+            # bit for bit (the frame changes are elementwise, the ZOH coefficients each env's own)
+            np.testing.assert_array_equal(obs, np.stack([r[0] for r in results]))
+            np.testing.assert_array_equal(rewards, [r[1] for r in results])
             for key in ("reward_task", "reward_noise_free", "v_dq0", "i_dq0", "m_abc", "tracking_error"):
-                np.testing.assert_allclose(info[key], np.stack([r[4][key] for r in results]), rtol=1e-12,
-                                           atol=1e-12, err_msg=key)
+                np.testing.assert_array_equal(info[key], np.stack([r[4][key] for r in results]), err_msg=key)
             assert list(truncated) == [r[3] for r in results] and not terminated.any()
 
 
@@ -352,27 +351,32 @@ def drive_batch_runs(tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("benchmark, case", [("grid", "hpo"), ("drive", "hpo"), ("drive", "steady-state"),
+@pytest.mark.parametrize("benchmark, case", [("grid", "hpo"), ("grid", "steady-state"), ("grid", "load-steps"),
+                                             ("drive", "hpo"), ("drive", "steady-state"),
                                              ("drive", "reference-changes")])
-def test_batched_evaluation_equals_sequential(benchmark, case, request):
+def test_batched_evaluation_equals_sequential_exactly(benchmark, case, request):
+    """The same floats as the episodes run one after another through TestCase.run (the batched
+    plant computes what each env computes alone, the policy runs row by row on aligned rows).
+    (The grid's validation case is one long episode of the same code path as steady-state.)"""
     spec, paths = request.getfixturevalue("batch_runs" if benchmark == "grid" else "drive_batch_runs")
     agent = evaluation.load_agent(paths[0])
     test_case = get_test_case(benchmark, case)
-    sequential = evaluation.evaluate_model(agent.model, agent.record, test_case)
+    sequential = test_case.run(evaluation.AgentController(agent.model, agent.record.spec))
     together = batched_evaluation.evaluate_batched(agent.model, agent.record, test_case)
-    assert together.mean_reward == pytest.approx(sequential.mean_reward, abs=1e-9, rel=0)
-    assert together.mean_reward_noise_free == pytest.approx(sequential.mean_reward_noise_free, abs=1e-9, rel=0)
-    assert together.rms_error == pytest.approx(sequential.rms_error, abs=1e-9, rel=0)
-    assert together.offset.keys() == sequential.offset.keys()
-    for axis, offset in sequential.offset.items():
-        assert together.offset[axis] == pytest.approx(offset, abs=1e-9, rel=0), axis
-    assert together.window_rewards.keys() == sequential.window_rewards.keys()
-    for name, value in sequential.window_rewards.items():
-        assert together.window_rewards[name] == pytest.approx(value, abs=1e-9, rel=0), name
+    assert together.summary() == sequential.summary()
+    assert together.window_rewards == sequential.window_rewards and together.steps == sequential.steps
+    # and evaluate_model takes the batched path for several episodes, with the same result
+    assert batched_evaluation.batchable(spec, test_case) == (len(test_case.episode_seeds) > 1)
+    assert evaluation.evaluate_model(agent.model, agent.record, test_case).summary() == sequential.summary()
 
 
 def test_batched_evaluation_refuses_the_gem_plant():
     """GEM steps one env at a time: a drive test case on plant=gem is no batch (sequential scoring runs it)."""
+    spec = schema.RunSpec("drive", "sec-ddpg", "ddpg", 100, dict(TINY))
+    assert not batched_evaluation.batchable(spec, get_test_case("drive", "hpo", episodes=2, plant="gem"))
+    assert batched_evaluation.batchable(spec, get_test_case("drive", "hpo", episodes=2))
+    assert not batched_evaluation.batchable(schema.RunSpec("drive", "sec-ddpg", "sac", 100, dict(TINY)),
+                                            get_test_case("drive", "hpo", episodes=2))
     with pytest.raises(InputError, match="plant='vector'"):
         batched_evaluation.evaluate_batched(None, schema.RunSpec("drive", "sec-ddpg", "ddpg", 100, dict(TINY)),
                                             get_test_case("drive", "steady-state", plant="gem"))

@@ -26,8 +26,11 @@ def voltage_tracking_reward(v_ref_dq0: np.ndarray, v_dq0: np.ndarray, v_lim: flo
 
 
 def rotate(matrix: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """matrix @ x over the last axis of x (a frame change of one vector or of a batch of them)."""
-    return np.matmul(matrix, x[..., None])[..., 0]
+    """matrix @ x over the last axis of x (a frame change of one vector or of a batch of them).
+
+    Written out elementwise, not as matmul: BLAS and numpy's matmul loops round a vector and a
+    batch differently, and a batch must compute exactly what its envs compute alone."""
+    return matrix[..., 0] * x[..., 0, None] + matrix[..., 1] * x[..., 1, None] + matrix[..., 2] * x[..., 2, None]
 
 
 def modulation_abc(action_dq0: np.ndarray, inverse_park: np.ndarray) -> np.ndarray:
@@ -44,8 +47,8 @@ def measure(v_abc: np.ndarray, i_abc: np.ndarray, noise_v: np.ndarray | None, pa
     task reward on the measured and on the true voltage (the evaluation metric).
     """
     v_abc_measured = v_abc if noise_v is None else v_abc + noise_v
-    # rows: measured v, true v, true i; one matrix product for the three transforms
-    signals_dq0 = np.stack([v_abc_measured, v_abc, i_abc], axis=-2) @ park.T
+    # rows: measured v, true v, true i; one frame change for the three (elementwise: see rotate)
+    signals_dq0 = rotate(park, np.stack([v_abc_measured, v_abc, i_abc], axis=-2))
     v_dq0_measured, v_dq0, i_dq0 = signals_dq0[..., 0, :], signals_dq0[..., 1, :], signals_dq0[..., 2, :]
     v_ref = np.broadcast_to(v_ref_dq0, v_dq0.shape)
     obs = np.concatenate([i_dq0 / p.i_lim, v_dq0_measured / p.v_lim, v_ref / p.v_lim], axis=-1).astype(np.float32)

@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import cmath
+import functools
 import math
 from dataclasses import dataclass
 
@@ -58,6 +59,14 @@ def _zoh_coefficients(r, p: GridParams, xp):
     return phi00, phi01, phi10, phi11, gamma0, gamma1
 
 
+@functools.lru_cache(maxsize=4096)
+def _phase_coefficients(r_load_ohm: float, p: GridParams) -> tuple[float, ...]:
+    """_zoh_coefficients of one load in python floats (cmath), cached: a load holds for many steps.
+    The batched plant takes each env's coefficients from here too, so a batch computes exactly
+    what its envs compute alone (numpy's complex functions round differently from cmath's)."""
+    return _zoh_coefficients(r_load_ohm, p, cmath)
+
+
 def zoh_discretise(r_load_ohm: np.ndarray | float, p: GridParams = GridParams()) -> tuple[np.ndarray, np.ndarray]:
     """Exact zero-order-hold discretisation of one phase for load resistances `r_load_ohm`.
 
@@ -93,9 +102,11 @@ class GridPlant:
     def step(self, m_abc: np.ndarray, r_load_ohm: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         check_resistances(r_load_ohm, "GridPlant.step")
         if isinstance(r_load_ohm, (float, int)):
-            coefficients = _zoh_coefficients(float(r_load_ohm), self.params, cmath)
+            coefficients = _phase_coefficients(float(r_load_ohm), self.params)
         else:
-            coefficients = _zoh_coefficients(np.asarray(r_load_ohm, dtype=float), self.params, np)
+            r = np.asarray(r_load_ohm, dtype=float)
+            table = np.array([_phase_coefficients(value, self.params) for value in r.ravel().tolist()])
+            coefficients = tuple(column.reshape(r.shape) for column in table.T)
         phi00, phi01, phi10, phi11, gamma0, gamma1 = coefficients
         i, v = self.i_abc, self.v_abc
         # x+ = Phi x + Gamma m, per phase

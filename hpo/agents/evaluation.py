@@ -18,6 +18,7 @@ from envs.agent_env import wrap_for_agent
 from envs.registry import get_test_case
 from envs.testcases import TestCase, TestResult
 from hpo.agents import build
+from hpo.agents.batched import evaluation as batched_evaluation
 from hpo.agents.rundir import RunDirectory, RunRecord, read_run_record
 from hpo.agents.schema import RunSpec
 
@@ -68,10 +69,17 @@ def load_agent(run_dir: str | Path, device: str = "cpu") -> Agent:
 def evaluate_model(model: OffPolicyAlgorithm, record_or_spec: RunRecord | RunSpec, test_case: TestCase | str,
                    trace: bool = False) -> TestResult:
     """Score `model`, trained as `record_or_spec` says, on a test case (a TestCase or its name for
-    the run's benchmark)."""
+    the run's benchmark).
+
+    A test case of several episodes (e.g. the HPO objective) runs them as one batch where the
+    benchmark has a batched plant env and the policy is deterministic (DDPG/TD3): the same floats
+    as one episode after another (hpo.agents.batched.evaluation), 4-8x faster. With `trace`, a
+    single episode, SAC or GEM's drive plant, the episodes run one after another."""
     spec = record_or_spec.spec if isinstance(record_or_spec, RunRecord) else record_or_spec
     if isinstance(test_case, str):
         test_case = get_test_case(spec.benchmark, test_case)
+    if not trace and batched_evaluation.batchable(spec, test_case):
+        return batched_evaluation.evaluate_batched(model, spec, test_case)
     return test_case.run(AgentController(model, spec), trace=trace)
 
 

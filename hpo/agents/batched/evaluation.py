@@ -9,10 +9,26 @@ from torch import nn
 from envs import vector
 from envs.errors import InputError
 from envs.registry import get_benchmark
-from envs.testcases import TestCase, TestResult, control_metrics
+from envs.testcases import TestCase, TestResult
 from hpo.agents import build, schema
 from hpo.agents.rundir import RunRecord
 from hpo.agents.schema import BATCHED_BENCHMARKS
+
+
+def batchable(spec: schema.RunSpec, test_case: TestCase) -> bool:
+    """Whether evaluate_batched runs `test_case` for an agent of `spec`, and gains by it: several
+    episodes, a deterministic policy (DDPG/TD3), a benchmark with a batched plant env whose
+    envs the test case builds (the drive's on the vector plant, not on GEM)."""
+    if len(test_case.episode_seeds) < 2 or spec.algo not in schema.BATCHED_ALGOS:
+        return False
+    benchmark = get_benchmark(test_case.benchmark)
+    if test_case.benchmark not in BATCHED_BENCHMARKS or benchmark.vector_env is None:
+        return False
+    try:
+        benchmark.make_vector_env([test_case.make_env()])
+    except InputError:       # envs the vector env does not batch
+        return False
+    return True
 
 
 def evaluate_batched(model: OffPolicyAlgorithm, record_or_spec: RunRecord | schema.RunSpec,
@@ -41,18 +57,12 @@ def evaluate_batched(model: OffPolicyAlgorithm, record_or_spec: RunRecord | sche
         rewards.append(info["reward_task"])
         noise_free.append(info["reward_noise_free"])
         errors.append(info["tracking_error"])
-    # (steps, episodes) -> (episodes, steps); errors (episodes, steps, axes)
-    rewards, noise_free, errors = np.array(rewards).T, np.array(noise_free).T, np.stack(errors, axis=1)
-    rms_error, offset = control_metrics(list(errors), test_case.metric, test_case.tracked_axes)
-    return TestResult(
-        test_case=test_case.name,
-        mean_reward=float(np.mean([test_case.metric(r) for r in rewards])),
-        mean_reward_noise_free=float(np.mean([test_case.metric(r) for r in noise_free])),
-        rms_error=rms_error,
-        offset=offset,
-        window_rewards={name: float(rewards[0][a:b].mean()) for name, (a, b) in test_case.windows.items()},
-        measurement_noise=bool(plants.has_measurement_noise),
-    )
+    # (steps, episodes) -> the episodes one after another, as TestCase.run lays them out
+    steps = len(rewards)
+    errors = np.stack(errors, axis=1)       # (episodes, steps, axes)
+    return test_case.result(np.array(rewards).T.ravel(), np.array(noise_free).T.ravel(),
+                            errors.reshape(len(seeds) * steps, -1), [steps] * len(seeds),
+                            measurement_noise=bool(plants.has_measurement_noise))
 
 
 def policy_actions(policy: nn.Module, obs: np.ndarray) -> np.ndarray:
@@ -65,5 +75,6 @@ def policy_actions(policy: nn.Module, obs: np.ndarray) -> np.ndarray:
     x = torch.as_tensor(obs, dtype=torch.float32)
     with torch.no_grad():
         for layer in policy.actor.mu:
-            x = torch.cat([layer(row) for row in x.split(1)]) if isinstance(layer, nn.Linear) else layer(x)
+            # each row copied to a fresh (aligned) tensor: MKL picks its kernel by alignment too
+            x = torch.cat([layer(row.clone()) for row in x.split(1)]) if isinstance(layer, nn.Linear) else layer(x)
     return policy.unscale_action(x.cpu().numpy())
