@@ -87,6 +87,11 @@ def reproducibility_card(card: Mapping[str, Any], title: str = "Reproducibility 
     versions = card.get("versions")
     lines += ([f"- {md(name)} {md(version)}" for name, version in versions.items()] if versions
               else [f"- packages: {NOT_RECORDED}"])
+    damaged = card.get("damaged_run_records")
+    if damaged:
+        lines += ["", f"## Damaged run records ({len(damaged)} done cells; their revision and versions are not "
+                  "counted above)", ""]
+        lines += [f"- {md(text)}" for text in damaged]
     return "\n".join(lines) + "\n"
 
 

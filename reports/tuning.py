@@ -87,9 +87,16 @@ def card_data(view: SweepView, studies: dict) -> dict[str, Any]:
             paper = schema.paper_config(view.benchmark.name, method, problem.algo)
             changed = {k: f"{v:.4g}" if isinstance(v, float) else v for k, v in values.items() if paper.get(k) != v}
             incumbents[f"{method} ({config.label}; fields that differ from the paper's)"] = changed or {"(none)": "-"}
-    records = [read_run_record(d) for d in view.cells.loc[view.cells["state"] == "done", "run_dir"]]
+    records, damaged = [], []
+    for run_dir in view.cells.loc[view.cells["state"] == "done", "run_dir"]:
+        try:
+            records.append(read_run_record(run_dir))
+        except (OSError, ValueError) as exc:     # a removed or damaged run directory: listed, not fatal
+            damaged.append(str(exc))
     data = {"search_space": space, "budget": budget, "tuning_seeds": tuning, "test_seeds": list(problem.seeds),
             "incumbents": incumbents}
+    if damaged:
+        data["damaged_run_records"] = damaged
     if records:
         revisions = Counter(r.git_revision for r in records)
         data["git_revision"] = ", ".join(f"{rev} ({n} cells)" if len(revisions) > 1 else rev

@@ -199,6 +199,28 @@ def test_report_of_a_missing_sweep_is_one_line_and_writes_nothing(stored, tmp_pa
     assert "failure factor" in capsys.readouterr().err and not out.exists()
 
 
+def test_a_removed_or_damaged_done_cell_is_listed_and_the_report_goes_on(stored, tmp_path, capsys):
+    """A done cell's run directory deleted, another's config.json garbage: the report is written,
+    the card lists both, the best-agent section says which it could not load (no traceback)."""
+    cells = stored.results.cells
+    done = cells[cells["state"] == "done"].sort_values(["method", "seed"])
+    removed, damaged = Path(done["run_dir"].iloc[0]), Path(done["run_dir"].iloc[-1]) / "config.json"
+    aside, record = tmp_path / "aside", damaged.read_bytes()
+    removed.rename(aside)
+    damaged.write_text("{not json")
+    try:
+        out = tmp_path / "report"
+        assert cli.main(["report", "--sweep", "tiny", "--out", str(out), "--storage", stored.url]) == 0
+    finally:
+        aside.rename(removed)
+        damaged.write_bytes(record)
+    assert "Traceback" not in capsys.readouterr().err
+    card = (out / "card.md").read_text()
+    assert "## Damaged run records (2 done cells" in card
+    assert "not valid JSON (a damaged run record)" in card and "no such file (not a training run directory)" in card
+    assert (out / "index.html").exists()
+
+
 def test_every_shipped_paper_scale_is_valid_and_small_has_eight_seeds_per_method():
     assert {"demo", "small", "paper"} <= set(scales.scale_names())
     for name in scales.scale_names():
