@@ -43,12 +43,13 @@ def tuning_section(view: SweepView, studies: dict, out_dir: Path) -> page.Sectio
 
 
 def sweep_budget(view: SweepView) -> dict[str, Any]:
-    """The sweep's cost: a done cell trained its steps; another the steps it reported reaching."""
+    """The sweep's cost: a done cell trained its steps; another the steps it reported reaching. A
+    cell of a batch spent its share of the batch's time (its trial lasts the whole batch)."""
     cells = view.cells
     steps = np.where(cells["state"] == "done", view.problem.steps,
                      pd.to_numeric(cells["progress_steps"], errors="coerce").fillna(0))
-    return card.study_budget(pd.DataFrame({"state": cells["state"], "env_steps": steps,
-                                           "cpu_s": pd.to_numeric(cells["duration_s"], errors="coerce").fillna(0)}))
+    cpu_s = pd.to_numeric(cells["duration_s"], errors="coerce").fillna(0) / cells["batch_cells"].clip(lower=1)
+    return card.study_budget(pd.DataFrame({"state": cells["state"], "env_steps": steps, "cpu_s": cpu_s}))
 
 
 def study_budget(study, definition) -> dict[str, Any]:

@@ -11,6 +11,7 @@ test case, so it inherits a difference of the same relative size; the same toler
 import os
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -28,6 +29,7 @@ from hpo.studies import store as study_store
 from hpo.studies.store import store_definition
 from hpo.sweeps import engine as sweep_engine
 from hpo.sweeps import results as sweep_results
+from reports.tuning import sweep_budget
 
 from helpers import FLOAT32, kill_9_and_list_finished, trials_per_cell, url_of
 from helpers import TINY_SWEEP_CONFIG as TINY
@@ -102,6 +104,11 @@ def test_a_batched_sweep_equals_the_sb3_sweep(two_sweeps):
     _, definition = study_store.open_study(url_of(tmp_path), "bat", read_only=True)
     assert (definition.problem.engine, definition.problem.batch_size) == ("batched", 8)
     assert main(["evaluate", "--agent", status.runs[0]["run_dir"], "--testcase", "steady-state"]) == 0
+    # each cell's trial lasts its whole batch: the report's budget counts a batch's time once
+    cells = sweep_results.results("bat", storage_url=url_of(tmp_path)).cells
+    assert cells["batch_cells"].tolist() == [3] * 6
+    budget = sweep_budget(SimpleNamespace(cells=cells, problem=definition.problem))
+    assert budget["cpu_hours"] == pytest.approx(cells.groupby("method")["duration_s"].mean().sum() / 3600)
 
 
 def test_diverged_seeds_fail_alone_and_the_rest_of_the_batch_is_trained_again(two_sweeps, tmp_path, monkeypatch):

@@ -149,7 +149,8 @@ class SweepResults:
 
 def results(name: str, *, storage_url: str | None = None) -> SweepResults:
     """Per cell: config, method, seed, key, state, run_dir, error, progress_steps (training steps
-    reached, where reported), duration_s (of the cell's latest attempt, where it ended) and
+    reached, where reported), duration_s (of the cell's latest attempt, where it ended; with the
+    batched engine its batch's), batch_cells (the cells run in that batch, 1 without one) and
     `<test case>:<metric>` columns."""
     import pandas as pd
 
@@ -164,7 +165,8 @@ def results(name: str, *, storage_url: str | None = None) -> SweepResults:
                "run_dir": trial.user_attrs.get("run_dir"), "error": trial.user_attrs.get("error"),
                "progress_steps": trial.user_attrs.get("progress_steps"),
                "duration_s": (trial.datetime_complete - trial.datetime_start).total_seconds()
-               if trial.datetime_complete and trial.datetime_start else None}
+               if trial.datetime_complete and trial.datetime_start else None,
+               "batch_cells": len(trial.user_attrs.get(lease.BATCH_ATTR) or [trial.number])}
         for case, metrics in trial.user_attrs.get("metrics", {}).items():
             row.update({f"{case}:{key}": value for key, value in metrics.items() if key != "test_case"})
         rows.append(row)
