@@ -68,8 +68,9 @@ def build_report(sweep_name: str, out_dir: str | Path, storage_url: str | None =
 
 
 def _studies(source: str, study_name: str | None, storage_url: str | None) -> dict[str, tuple[Any, Any]]:
-    """{name: (study, definition)}: the study asked for and the study the sweep's configurations
-    came from (`study:NAME[#K]`), read-only; a missing source study is left out (the card says so)."""
+    """{name: (study, definition)}: the study asked for and the studies the sweep's configurations
+    came from (`study:NAME[#K]`, several joined by "+"), read-only; a missing source study is left
+    out (the card says so)."""
     from hpo.execution import storage
     from hpo.studies.store import open_study
 
@@ -78,7 +79,8 @@ def _studies(source: str, study_name: str | None, storage_url: str | None) -> di
     if study_name is not None:
         found[study_name] = open_study(url, study_name, read_only=True)
     if source.startswith("study:"):
-        name = source[len("study:"):].partition("#")[0]
-        if name not in found and storage.study_exists(url, name):
-            found[name] = open_study(url, name, read_only=True)
+        for part in source.split("+"):
+            name = part[len("study:"):].partition("#")[0]
+            if name not in found and storage.study_exists(url, name):
+                found[name] = open_study(url, name, read_only=True)
     return found

@@ -62,6 +62,9 @@ def test_the_tuning_stage_killed_mid_study_and_resumed_ends_with_the_uninterrupt
     out, err = whole.communicate(timeout=900)
     assert whole.returncode == 0, out[-2000:] + err[-2000:]
     assert "tuning 1/2: study paper-tiny-grid-sec-ddpg" in out and "tuning 2/2: study paper-tiny-grid-ddpg" in out
+    # the card counts both tuning studies (the sweep's source joins them with "+")
+    card = (tmp_path / "whole" / "grid" / "card.md").read_text()
+    assert "| study paper-tiny-grid-sec-ddpg |" in card and "| study paper-tiny-grid-ddpg |" in card
 
     killed = run_paper(tmp_path, "again")
     url, name = f"sqlite:///{tmp_path / 'again' / 'sec_hpo.db'}", "paper-tiny-grid-sec-ddpg"
