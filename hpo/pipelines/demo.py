@@ -1,6 +1,8 @@
 """`sec-hpo demo`: the main job end to end at a small budget, on SQLite, in one folder.
 
-1. the PI baselines on every grid test case (the numbers the paper's PI column is compared with);
+1. the PI baselines on the grid test cases the sweep scores (steady-state, load-steps; the long
+   validation and HPO cases took about a third of the demo: `sec-hpo evaluate --controller pi
+   --testcase validation` runs them);
 2. a tiny SEC-DDPG HPO study (studies/search/demo_grid_sec.yaml: a few trials, 2 worker processes);
 3. its best configuration as a run file, then a seed sweep of it: SEC-DDPG and DDPG on 3 fresh
    seeds each (not the seeds the study tuned on), every agent on the steady-state and load-steps
@@ -36,7 +38,7 @@ SWEEP_TEST_CASES = ["steady-state", "load-steps"]
 def pi_baseline_table(out: Path) -> Path:
     grid = get_benchmark("grid")
     rows = []
-    for name in tqdm(grid.test_case_names(), desc="grid PI test cases", unit="case"):
+    for name in tqdm(SWEEP_TEST_CASES, desc="grid PI test cases", unit="case"):
         rows.append(grid.test_case(name).run(grid.baseline()).summary())
     table = pd.DataFrame(rows).set_index("test_case")
     print(table.to_string(float_format=lambda v: f"{v:.5f}", na_rep="n/a"))
@@ -63,7 +65,7 @@ def run_sweep(out: Path, url: str) -> None:
 def run(out: Path) -> Path:
     """The whole demo into `out`; the report's index.html."""
     out.mkdir(parents=True, exist_ok=True)
-    print("== 1/4 PI baselines on the grid test cases")
+    print(f"== 1/4 PI baselines on the grid test cases {', '.join(SWEEP_TEST_CASES)}")
     pi_table = pi_baseline_table(out)
     print("\n== 2/4 tiny SEC-DDPG HPO study (2 worker processes, SQLite)")
     url = run_study(out)
