@@ -84,6 +84,10 @@ def kill_9_and_list_finished(launcher: subprocess.Popen, url: str, name: str) ->
 TINY_SWEEP_CONFIG = {"actor_layers": 1, "actor_neurons": 10, "critic_layers": 1, "critic_neurons": 16,
                      "batch_size": 16, "train_freq": 50, "episode_steps": 150, "learning_starts": 50}
 
+# a search of learning_rate alone must fix the final rate at most the search's floor (1e-6); with
+# the default final rate (3.13e-4) half the sampled trials would be invalid, and are refused
+LR_FLOOR = {"final_learning_rate": 1e-6}
+
 
 def sweep_run_file(tmp_path: Path, **config) -> Path:
     """A run file of tiny SEC-DDPG grid agents (TINY_SWEEP_CONFIG, `config` on top), 300 steps."""

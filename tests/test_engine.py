@@ -31,7 +31,7 @@ from hpo.sweeps import engine as sweep_engine
 from hpo.sweeps import results as sweep_results
 from reports.tuning import sweep_budget
 
-from helpers import FLOAT32, kill_9_and_list_finished, trials_per_cell, url_of
+from helpers import FLOAT32, LR_FLOOR, kill_9_and_list_finished, trials_per_cell, url_of
 from helpers import TINY_SWEEP_CONFIG as TINY
 from helpers import sweep_command as cli
 from helpers import sweep_run_file as run_file
@@ -185,7 +185,7 @@ def test_kill_9_mid_batch_then_resume_completes_each_cell_once(two_sweeps, tmp_p
 
 def agent_study(tmp_path: Path, engine: str, **extra) -> Path:
     data = {"benchmark": "grid", "method": "sec-ddpg", "engine": engine, "budget_steps": 300, "trials": 1,
-            "search": ["learning_rate", "gamma"], "fixed": TINY,
+            "search": ["learning_rate", "gamma"], "fixed": {**TINY, **LR_FLOOR},
             "objective": {"options": {"episodes": 1, "episode_steps": 100}, "seeds_per_trial": 3,
                           "seed_pool": "0-9"},
             "lease": {"heartbeat_s": 1, "grace_s": 5}, **extra}

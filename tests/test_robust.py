@@ -28,6 +28,8 @@ from hpo.studies import store as study_store
 from hpo.studies.definition import ObjectiveSpec
 from hpo.studies.store import SEED_POOL_ATTR, store_definition
 
+from helpers import LR_FLOOR
+
 PAPER = {"voltage_kp": 0.0, "voltage_ki": 182.0, "current_kp": 0.0308, "current_ki": 13.3584}
 # a clearly worse cascade: a weak voltage integrator and a sluggish current loop
 DETUNED = {"voltage_kp": 0.0, "voltage_ki": 5.0, "current_kp": 0.003, "current_ki": 1.0}
@@ -244,7 +246,7 @@ def test_an_agent_trial_with_seed_pruning_trains_and_scores_each_seed(tmp_path):
     tiny = {"actor_layers": 1, "actor_neurons": 10, "critic_layers": 1, "critic_neurons": 16, "batch_size": 16,
             "train_freq": 50, "episode_steps": 150, "learning_starts": 50}
     data = {"benchmark": "grid", "method": "sec-ddpg", "budget_steps": 300, "evaluations": 2, "trials": 1,
-            "search": ["learning_rate", "gamma"], "fixed": tiny, "pruner": {"name": "wilcoxon"},
+            "search": ["learning_rate", "gamma"], "fixed": {**tiny, **LR_FLOOR}, "pruner": {"name": "wilcoxon"},
             "objective": {"options": {"episodes": 1, "episode_steps": 100}, "seeds_per_trial": 2,
                           "seed_pool": "0-9", "metric": "rms_error", "aggregate": "median"},
             "lease": {"heartbeat_s": 1, "grace_s": 5}}

@@ -221,6 +221,13 @@ def test_resume_refuses_a_changed_search_space(tmp_path, capsys):
      "gamma is both searched and fixed"),
     ("benchmark: grid\nmethod: sec-ddpg\nbudget_steps: 100\nsearch: [gammma]\n", "s.db",
      "unknown hyperparameter 'gammma'"),
+    # half of such a search's trials would be invalid (alpha below the default final rate 3.13e-4)
+    ("benchmark: grid\nmethod: ddpg\nbudget_steps: 100\nsearch: [learning_rate]\n", "s.db",
+     "search: learning_rate is searched down to 1e-06, but final_learning_rate stays 0.000313 (the default)"),
+    ("benchmark: grid\nmethod: ddpg\nbudget_steps: 100\nsearch: [learning_rate]\nfixed: {final_learning_rate: 1e-5}\n",
+     "s.db", "final_learning_rate stays 1e-05 (fixed) and must be at most learning_rate"),
+    ("benchmark: grid\nmethod: ddpg\nbudget_steps: 100\nsearch: [lr_decay_start]\n", "s.db",
+     "search: lr_decay_start is searched up to 1, but lr_decay_end stays 0.324 (the default)"),
     ("benchmark: grid\nmethod: pi\nsearch: {voltage_ki: {low: 1, high: 2}}\nsampler: {name: bayes}\n", "s.db",
      "sampler.name = 'bayes' is not allowed"),
     ("benchmark: grid\nmethod: sec-ddpg\nbudget_steps: 100\npruner: {name: median, reduction_factor: 2}\n", "s.db",

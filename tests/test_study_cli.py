@@ -30,7 +30,7 @@ from hpo.studies import results as study_results
 from hpo.studies.agent_problem import AgentProblem
 from hpo.studies.pi_problem import PIProblem
 
-from helpers import REPO, one_error_line, pi_study, url_of
+from helpers import LR_FLOOR, REPO, one_error_line, pi_study, url_of
 
 ENV = {**os.environ, "PYTHONPATH": str(REPO)}
 
@@ -147,7 +147,8 @@ def test_more_workers_than_cores_is_warned(tmp_path, monkeypatch, caplog):
 def agent_definition(**objective):
     return study_definition.parse_definition({
         "benchmark": "grid", "method": "sec-ddpg", "budget_steps": 1000, "search": ["learning_rate", "lr_decay_end"],
-        "fixed": {"lr_decay_start": 0.2, "critic_neurons": 16}, "objective": {"options": {"episodes": 1}, **objective}})
+        "fixed": {"lr_decay_start": 0.2, "critic_neurons": 16, **LR_FLOOR},
+        "objective": {"options": {"episodes": 1}, **objective}})
 
 
 def agent_trial(seed: int, seeds: list[int]) -> optuna.trial.FrozenTrial:

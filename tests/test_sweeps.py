@@ -17,8 +17,8 @@ from hpo.studies import store as study_store
 from hpo.sweeps import engine as sweep_engine
 from hpo.sweeps import results as sweep_results
 
+from helpers import LR_FLOOR, kill_9_and_list_finished, per_seed, trials_per_cell, url_of
 from helpers import TINY_SWEEP_CONFIG as TINY
-from helpers import kill_9_and_list_finished, per_seed, trials_per_cell, url_of
 from helpers import sweep_command as cli
 from helpers import sweep_run_file as run_file
 
@@ -130,7 +130,7 @@ def test_a_failing_cell_is_recorded_and_does_not_stop_the_sweep(tmp_path, monkey
 
 def test_a_sweep_from_a_study_refuses_its_tuning_seeds(tmp_path, capsys):
     definition = {"benchmark": "grid", "method": "sec-ddpg", "budget_steps": 300, "trials": 2, "workers": 1,
-                  "seed": 5, "search": ["learning_rate", "gamma"], "fixed": TINY,
+                  "seed": 5, "search": ["learning_rate", "gamma"], "fixed": {**TINY, **LR_FLOOR},
                   "objective": {"options": {"episodes": 1, "episode_steps": 100}, "seed_pool": "5-9"}}
     (tmp_path / "s.yaml").write_text(yaml.safe_dump(definition))
     study_engine.launch(tmp_path / "s.yaml", name="tuned", storage_url=url_of(tmp_path))

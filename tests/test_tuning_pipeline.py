@@ -13,7 +13,7 @@ from optuna.trial import TrialState
 
 from hpo.execution import storage
 
-from helpers import command
+from helpers import LR_FLOOR, command
 
 TINY_NETS = {"actor_layers": 1, "actor_neurons": 10, "critic_layers": 1, "critic_neurons": 16, "batch_size": 16,
              "train_freq": 50, "episode_steps": 150, "learning_starts": 50}
@@ -22,7 +22,7 @@ TINY_NETS = {"actor_layers": 1, "actor_neurons": 10, "critic_layers": 1, "critic
 def study_file(folder: Path, method: str) -> str:
     search = ["learning_rate", "gamma", "tau", *(["integrator_gain"] if method == "sec-ddpg" else [])]
     definition = {"benchmark": "grid", "method": method, "algo": "ddpg", "engine": "batched", "budget_steps": 300,
-                  "trials": 2, "workers": 1, "seed": 3, "search": search, "fixed": TINY_NETS,
+                  "trials": 2, "workers": 1, "seed": 3, "search": search, "fixed": {**TINY_NETS, **LR_FLOOR},
                   "sampler": {"name": "tpe", "startup_trials": 1},
                   "objective": {"test_case": "hpo", "options": {"episodes": 1, "episode_steps": 200},
                                 "seeds_per_trial": 2, "aggregate": "median"},

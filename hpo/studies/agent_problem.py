@@ -63,6 +63,7 @@ class AgentProblem(Problem):
         problem = cls(method, algo, budget, evaluations, search, fixed, engine)
         if not problem.searched:
             raise InputError("search: empty search space (every searched field is fixed)")
+        _check_bound_pairs(problem.searched, fixed, method, algo)
         return problem
 
     @property
@@ -110,3 +111,25 @@ class AgentProblem(Problem):
         seeds = trial.user_attrs.get("seeds") or [trial.user_attrs["seed"]]
         return {"benchmark": definition.benchmark, "method": self.method, "algo": self.algo,
                 "steps": self.budget_steps, "seed": int(seeds[0]), "config": dict(self.trial_config(trial))}
+
+
+# (field, its bound, which side): final_learning_rate <= learning_rate, lr_decay_end >= lr_decay_start
+_BOUND_PAIRS = (("final_learning_rate", "learning_rate", "low"), ("lr_decay_end", "lr_decay_start", "high"))
+
+
+def _check_bound_pairs(searched: list[str], fixed: dict[str, Any], method: str, algo: str) -> None:
+    """Refuse a search whose trials could not all be valid: a bound searched while the field it
+    bounds is not (searched together, the field is searched relative to its bound)."""
+    for name, bound, side in _BOUND_PAIRS:
+        if bound not in searched or name in searched:
+            continue
+        value = schema.field_for(name, method, algo).check(fixed[name]) if name in fixed \
+            else schema.field_for(name, method, algo).default
+        f = schema.field_for(bound, method, algo)
+        reach = f.low if side == "low" else f.high
+        if (value > reach) if side == "low" else (value < reach):
+            where = "fixed" if name in fixed else "the default"
+            direction, relation = ("down", "at most") if side == "low" else ("up", "at least")
+            raise InputError(f"search: {bound} is searched {direction} to {reach:g}, but {name} stays {value:g} "
+                             f"({where}) and must be {relation} {bound}: search {name} too, or fix it at {reach:g}")
+

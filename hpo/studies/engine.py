@@ -79,12 +79,14 @@ def _start_line(study: optuna.Study, definition: StudyDefinition) -> None:
                     WORKER_MEMORY_MB, definition.workers * WORKER_MEMORY_MB / 1000)
 
 
-def _study_worker(url: str, name: str, device: str, worker: pool.Worker) -> None:
+def _study_worker(url: str, name: str, device: str, worker: pool.Worker,
+                  definition: StudyDefinition | None = None) -> None:
     """What each worker process runs: this study's trials (sampled per trial, hpo.studies.samplers), training on
-    the torch `device`."""
+    the torch `device`. The stored definition is parsed here, once per process, unless the caller
+    (a worker command in its own process) passes the one it has parsed."""
     import warnings
     warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-    study, definition = open_study(url, name, sampler=True)
+    study, definition = open_study(url, name, sampler=True, definition=definition)
     workers.run_trials(worker, study, definition.problem.objective(definition, device), budget=definition.trials,
                            policy=definition.lease, trial_seed=definition.trial_seed,
                            queued_only=definition.problem.queued_only)
@@ -148,7 +150,7 @@ def launch(path: str | Path, *, name: str | None = None, storage_url: str | None
         study.enqueue_trial(params, user_attrs={"source": "paper"})
     if not create_only:
         run(url, name, executor=executor, scheduler=scheduler, device=device, definition=definition)
-    return status(name, storage_url=url)
+    return status(name, storage_url=url, definition=definition)
 
 
 def resume(name: str, *, storage_url: str | None = None, trials: int | None = None, workers: int | None = None,
@@ -184,17 +186,20 @@ def resume(name: str, *, storage_url: str | None = None, trials: int | None = No
     _warn_provenance(name, study.user_attrs.get("provenance", {}))
     store_definition(study, definition, source, overrides)
     run(url, name, executor=executor, scheduler=scheduler, device=device, definition=definition)
-    return status(name, storage_url=url)
+    return status(name, storage_url=url, definition=definition)
 
 
-def serve(url: str, name: str, *, index: int = 0, device: str = "cpu") -> None:
+def serve(url: str, name: str, *, index: int = 0, device: str = "cpu",
+          definition: StudyDefinition | None = None) -> None:
     """Run trials of study `name` in this process until none are left (`study worker`, `sweep
     worker`: any node may start one at any time). SIGTERM/SIGINT end the running trial as failed
-    and re-queued, then raise hpo.execution.pool.Interrupted."""
-    open_study(url, name)       # refuses a missing study or one without a definition
+    and re-queued, then raise hpo.execution.pool.Interrupted. `definition`: the study's stored one,
+    where the caller has parsed it already."""
+    if definition is None:
+        _, definition = open_study(url, name)   # refuses a missing study or one without a definition
     signals = pool.StopSignals.install()
     log.info("worker %d on study %s", index, name)
-    _study_worker(url, name, device, pool.Worker(index, signals=signals))
+    _study_worker(url, name, device, pool.Worker(index, signals=signals), definition)
     if signals.received:
         raise pool.Interrupted(signals.received)
 

@@ -95,9 +95,10 @@ def state_counts(trials: list[FrozenTrial]) -> dict[str, int]:
     return counts
 
 
-def status(name: str, *, storage_url: str | None = None) -> StudyStatus:
+def status(name: str, *, storage_url: str | None = None, definition: StudyDefinition | None = None) -> StudyStatus:
+    """Study `name`'s trials, leases and budget (`definition`: its stored one, where the caller has it)."""
     url = storage.resolve_url(storage_url)
-    study, definition = open_study(url, name, read_only=True)
+    study, definition = open_study(url, name, read_only=True, definition=definition)
     trials = study.get_trials(deepcopy=False)
     stale = {trial.number: reason for trial, reason in lease.stale_trials(study, definition.lease)}
     now = datetime.datetime.now()

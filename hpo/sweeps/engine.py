@@ -186,7 +186,7 @@ def serve(name: str, *, storage_url: str | None = None, index: int = 0, device: 
     url = storage.resolve_url(storage_url)
     study, definition = _open_sweep(url, name)
     _store_baseline(study, definition)
-    serve_study(url, name, index=index, device=device)
+    serve_study(url, name, index=index, device=device, definition=definition)
     return status(name, storage_url=url, definition=definition)
 
 

@@ -43,7 +43,10 @@ def file_label(path: str | Path) -> str:
 
 
 def for_method(config: dict[str, Any], method: str, algo: str) -> schema.Config:
-    """`config` as a config of `method`: the fields that exist for it (the rest keep the schema's values)."""
+    """`config` as a config of `method`: the fields that exist for it (the rest keep the schema's values).
+    A config already validated for `method` is returned as it is."""
+    if isinstance(config, schema.Config) and (config.method, config.algo) == (method, algo):
+        return config
     names = {f.name for f in schema.fields_for(method, algo)}
     return schema.validate({k: v for k, v in config.items() if k in names}, method, algo)
 
