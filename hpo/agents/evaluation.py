@@ -78,8 +78,9 @@ def evaluate_model(model: OffPolicyAlgorithm, record_or_spec: RunRecord | RunSpe
     spec = record_or_spec.spec if isinstance(record_or_spec, RunRecord) else record_or_spec
     if isinstance(test_case, str):
         test_case = get_test_case(spec.benchmark, test_case)
-    if not trace and batched_evaluation.batchable(spec, test_case):
-        return batched_evaluation.evaluate_batched(model, spec, test_case)
+    plants = None if trace else batched_evaluation.batch_plants(spec, test_case)
+    if plants is not None:
+        return batched_evaluation.evaluate_batched(model, spec, test_case, plants)
     return test_case.run(AgentController(model, spec), trace=trace)
 
 

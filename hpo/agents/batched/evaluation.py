@@ -15,37 +15,44 @@ from hpo.agents.rundir import RunRecord
 from hpo.agents.schema import BATCHED_BENCHMARKS
 
 
-def batchable(spec: schema.RunSpec, test_case: TestCase) -> bool:
-    """Whether evaluate_batched runs `test_case` for an agent of `spec`, and gains by it: several
-    episodes, a deterministic policy (DDPG/TD3), a benchmark with a batched plant env whose
-    envs the test case builds (the drive's on the vector plant, not on GEM)."""
+def batch_plants(spec: schema.RunSpec, test_case: TestCase):
+    """The test case's episode envs as one batched plant env (one env per episode seed), or None
+    where evaluate_batched would not run it or would not gain: one episode, a stochastic policy
+    (SAC), a benchmark without a batched plant env, or envs that it does not batch (the drive on
+    GEM's plant)."""
     if len(test_case.episode_seeds) < 2 or spec.algo not in schema.BATCHED_ALGOS:
-        return False
+        return None
     benchmark = get_benchmark(test_case.benchmark)
-    if test_case.benchmark not in BATCHED_BENCHMARKS or benchmark.vector_env is None:
-        return False
+    if benchmark.vector_env is None:
+        return None
     try:
-        benchmark.make_vector_env([test_case.make_env()])
-    except InputError:       # envs the vector env does not batch
-        return False
-    return True
+        return benchmark.make_vector_env([test_case.make_env() for _ in test_case.episode_seeds])
+    except InputError:
+        return None
+
+
+def batchable(spec: schema.RunSpec, test_case: TestCase) -> bool:
+    """Whether evaluate_model runs `test_case` for an agent of `spec` as one batch (batch_plants)."""
+    return batch_plants(spec, test_case) is not None
 
 
 def evaluate_batched(model: OffPolicyAlgorithm, record_or_spec: RunRecord | schema.RunSpec,
-                     test_case: TestCase) -> TestResult:
+                     test_case: TestCase, plants=None) -> TestResult:
     """hpo.agents.evaluation.evaluate_model with the test case's episodes run as one batch (DDPG/TD3).
 
-    The episodes' plant envs come from the test case itself (make_env, one per episode seed) and
-    are stepped by the benchmark's vector env under the agent's batched stack (SEC without penalties, the
-    trained xi); the metrics are those TestCase.run computes. The episodes of a test case have
-    one length (the vector envs' lockstep).
+    The episodes' plant envs come from the test case itself (make_env, one per episode seed;
+    `plants`: those already batched by batch_plants) and are stepped by the benchmark's vector
+    env under the agent's batched stack (SEC without penalties, the trained xi); the metrics are
+    those TestCase.run computes. The episodes of a test case have one length (the vector envs'
+    lockstep).
     """
     spec = record_or_spec.spec if isinstance(record_or_spec, RunRecord) else record_or_spec
-    if test_case.benchmark not in BATCHED_BENCHMARKS:
-        raise InputError(f"batched evaluation runs benchmark {', '.join(BATCHED_BENCHMARKS)} only, "
-                         f"got {test_case.benchmark!r}")
     seeds = [int(seed) for seed in test_case.episode_seeds]
-    plants = get_benchmark(test_case.benchmark).make_vector_env([test_case.make_env() for _ in seeds])
+    if plants is None:
+        if get_benchmark(test_case.benchmark).vector_env is None:
+            raise InputError(f"batched evaluation runs benchmark {', '.join(BATCHED_BENCHMARKS)} only, "
+                             f"got {test_case.benchmark!r}")
+        plants = get_benchmark(test_case.benchmark).make_vector_env([test_case.make_env() for _ in seeds])
     venv = vector.wrap_for_agent(plants, past_measurements=spec.config["past_measurements"],
                                  sec=build.sec_config(spec.config, spec.method, total_steps=0))
     obs, _ = venv.reset(seed=seeds)
