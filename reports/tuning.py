@@ -73,7 +73,9 @@ def card_data(view: SweepView, studies: dict) -> dict[str, Any]:
     from hpo.agents.rundir import read_run_record
 
     problem = view.problem
-    space = {f"{name}: {param}": text for name, (_, definition) in studies.items()
+    # an integer field's signature reads "int int [1, 4]" (its kind, then its range text, which names
+    # the kind too); it stays so in the studies' fingerprints, and is shown once here
+    space = {f"{name}: {param}": text.replace("int int [", "int [", 1) for name, (_, definition) in studies.items()
              for param, text in definition.problem.search_signature().items()}
     if not space:
         space = {"(no search)": f"the sweep trains fixed configurations (--config {problem.source})"}
