@@ -54,7 +54,8 @@ def sweep_budget(view: SweepView) -> dict[str, Any]:
 
 def study_budget(study, definition) -> dict[str, Any]:
     """A study's cost, pruned and failed trials included: a complete trial trained each of its seeds
-    for the budget; a pruned or failed one up to its last reported step (steps count across seeds)."""
+    for the budget; a pruned or failed one up to its last reported step (steps count across seeds).
+    The trials of one population (engine population) share its time."""
     budget = getattr(definition.problem, "budget_steps", 0)
     rows = []
     for trial in study.get_trials(deepcopy=False):
@@ -64,6 +65,8 @@ def study_budget(study, definition) -> dict[str, Any]:
             steps = max(trial.intermediate_values, default=0)
         duration = (trial.datetime_complete - trial.datetime_start).total_seconds() \
             if trial.datetime_complete and trial.datetime_start else 0.0
+        # a trial of a population lasts the whole population: its share is the population's time over its trials
+        duration /= len(trial.user_attrs.get("batch") or [trial.number])
         rows.append({"state": trial.state.name.lower(), "env_steps": steps, "cpu_s": duration})
     return card.study_budget(pd.DataFrame(rows, columns=["state", "env_steps", "cpu_s"]))
 

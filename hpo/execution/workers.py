@@ -79,11 +79,12 @@ class BatchObjective:
     """An objective over several queued trials at once (sweep cells trained as one batch).
 
     `group(trial)` says which queued trials may share a batch, `batch_size` how many at most;
-    `objective(trials)` returns each trial's value (NaN: that trial failed). What it raises
-    ends every trial of the batch alike (run_batch).
+    `objective(trials)` returns each trial's value (NaN: that trial failed; an optuna.TrialPruned:
+    that trial was pruned). What it raises ends every trial of the batch alike (run_batch).
     """
 
     batch_size: int = 1
+    asks_new: bool = False      # True: a batch also takes new trials from the sampler (claim_population)
 
     def group(self, trial: FrozenTrial) -> Hashable:
         raise NotImplementedError
@@ -112,6 +113,29 @@ def claim_batch(study: optuna.Study, objective: BatchObjective, holder: lease.Ho
     return claimed
 
 
+def claim_population(study: optuna.Study, objective: BatchObjective, holder: lease.Holder, budget: int,
+                     queued_only: bool) -> list[optuna.Trial]:
+    """Up to `batch_size` trials for one population (an objective that asks new trials): the queued
+    ones first (claim_batch), then new ones from the sampler while the budget allows; a new one
+    that turns out to exceed it (another worker took the slot meanwhile) is given back."""
+    trials = claim_batch(study, objective, holder)
+    while len(trials) < objective.batch_size and not queued_only and wants_work(study, budget):
+        trial = _ask(study)
+        record_holder(trial, holder)
+        if not lease.was_queued(study, trial) and over_budget(study, trial, budget):
+            lease.give_back(study, trial)
+            break
+        trials.append(trial)
+    return trials
+
+
+def _ask(study: optuna.Study) -> optuna.Trial:
+    with warnings.catch_warnings():
+        # optuna's note that its heartbeat expects Study.optimize: hpo.execution.lease beats here instead
+        warnings.simplefilter("ignore", UserWarning)
+        return study.ask()
+
+
 def record_holder(trial: optuna.Trial, holder: lease.Holder) -> None:
     """Record who runs `trial`, first thing after taking it: until then a dead worker's trial
     looks like one still being taken, stale only after lease.grace_s (hpo.execution.lease), so `resume`
@@ -128,7 +152,8 @@ def run_trials(worker: Worker, study: optuna.Study, objective: Callable[[optuna.
     A trial without a `seed` user attr gets `trial_seed(trial.number)`. A new trial that turns out
     to exceed the budget (another worker took the last slot at the same moment) is given back:
     failed with `given_back` set, before it ran anything. A BatchObjective takes queued trials
-    only, a batch at a time (claim_batch), in this process."""
+    only, a batch at a time (claim_batch), in this process; one that asks new trials (a
+    population) takes queued and new ones (claim_population)."""
     signals = signals or worker.signals or StopSignals.install()
     batched = isinstance(objective, BatchObjective)
     if worker.remote is not None:
@@ -136,19 +161,20 @@ def run_trials(worker: Worker, study: optuna.Study, objective: Callable[[optuna.
             raise ValueError("a batch objective runs in its worker's process, not remotely")
         objective = functools.partial(worker.remote, objective)
     holder = lease.Holder.current(worker.index)
+    asks = batched and objective.asks_new
     while not signals.received:
         lease.reap_stale(study, policy)
-        if study.user_attrs.get(HALTED_ATTR) or not wants_work(study, budget, queued_only=queued_only or batched):
+        only_queued = queued_only or (batched and not asks)
+        if study.user_attrs.get(HALTED_ATTR) or not wants_work(study, budget, queued_only=only_queued):
             return
         if batched:
-            trials, run = claim_batch(study, objective, holder), objective
+            trials = claim_population(study, objective, holder, budget, queued_only) if asks else \
+                claim_batch(study, objective, holder)
+            run = objective
             if not trials:
                 continue
         else:
-            with warnings.catch_warnings():
-                # optuna's note that its heartbeat expects Study.optimize: hpo.execution.lease beats here instead
-                warnings.simplefilter("ignore", UserWarning)
-                trial = study.ask()
+            trial = _ask(study)
             record_holder(trial, holder)
             # a new trial where the queue emptied meanwhile (queued_only) or beyond the budget is not run
             if not lease.was_queued(study, trial) and (queued_only or over_budget(study, trial, budget)):
@@ -221,7 +247,14 @@ def run_batch(study: optuna.Study, trials: list[optuna.Trial],
             requeue_all(failed, "code error")
             raise
         else:
-            finish_all(TrialState.COMPLETE, values)
+            for trial, value in zip(trials, values, strict=True):
+                pruned = isinstance(value, optuna.TrialPruned)
+                try:
+                    _finish(study, trial, start, TrialState.PRUNED if pruned else TrialState.COMPLETE,
+                            value=None if pruned else value, **({"prune_reason": str(value)} if pruned else {}))
+                except optuna.exceptions.UpdateFinishedTrialError:
+                    log.warning("trial %d was failed by another process while it ran; its result is dropped",
+                                trial.number)
 
 
 def _finish(study: optuna.Study, trial: optuna.Trial, start: tuple[float, float], state: TrialState,

@@ -59,7 +59,7 @@ class AgentObjective:
 
         def score_trained(k: int, model) -> TestResult:
             spend.train_steps = (k + 1) * p.budget_steps
-            score = self._score(model, spec)
+            score = self.score(model, spec)
             if curve:      # the last point of the seed's learning curve
                 trial.report(getattr(score, d.objective.metric), (k + 1) * p.budget_steps)
             return score
@@ -86,7 +86,8 @@ class AgentObjective:
             self._baseline = self.test_case.run(get_benchmark(self.definition.benchmark).baseline())
         return self._baseline
 
-    def _score(self, model, spec: schema.RunSpec) -> TestResult:
+    def score(self, model, spec: schema.RunSpec) -> TestResult:
+        """The objective test case's result of `model` (FloatingPointError where it is not finite)."""
         result = evaluate_model(model, spec, self.test_case)
         if not math.isfinite(result.mean_reward):
             raise FloatingPointError(f"non-finite mean reward {result.mean_reward}")
@@ -94,7 +95,7 @@ class AgentObjective:
 
     def _report(self, trial: optuna.Trial, spec: schema.RunSpec, spend: Spend, model, step: int, *,
                 offset: int) -> None:
-        result = self._score(model, spec)
+        result = self.score(model, spec)
         spend.train_steps, spend.eval_steps = offset + step, spend.eval_steps + result.steps
         metric = self.definition.objective.metric
         trial.report(getattr(result, metric), offset + step)

@@ -4,7 +4,14 @@ hyperparameters the sampler draws from the schema's table and scores them on the
 `engine: batched` trains a trial's seeds as one batch (hpo.agents.batched), then scores each seed as
 the sb3 engine does. The batch ends together, so nothing is reported before every seed is
 trained: learning-curve points within training (`evaluations` > 1) and the Wilcoxon pruner
-(which stops drawing seeds) are refused with it."""
+(which stops drawing seeds) are refused with it.
+
+`engine: population` trains `population` trials at once, every seed of each, as one population
+(hpo.agents.batched.population: members of different configurations, each the agent it is
+alone, bit for bit), then scores and tells each trial on its own (hpo.studies.population_objective).
+A worker asks the sampler for that many trials at a time (queued ones first); they share one
+budget and no learning curve is reported before the end, so the members of a population finish
+together and the next population starts full. The same refusals as batched apply."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -17,10 +24,14 @@ from hpo.agents import schema, search
 from hpo.studies.parse import count, mapping
 from hpo.studies.problem import Problem
 
+STUDY_ENGINES = (*schema.ENGINES, "population")
+DEFAULT_POPULATION = 8
+MAX_POPULATION = 1024
+
 
 @dataclass(frozen=True)
 class AgentProblem(Problem):
-    KEYS: ClassVar[list[str]] = ["algo", "engine", "budget_steps", "evaluations", "search", "fixed"]
+    KEYS: ClassVar[list[str]] = ["algo", "engine", "population", "budget_steps", "evaluations", "search", "fixed"]
 
     method: str
     algo: str
@@ -28,7 +39,8 @@ class AgentProblem(Problem):
     evaluations: int = 1
     search: Any = "all"             # "all" (the paper's table) or a list of schema fields
     fixed: dict[str, Any] = field(default_factory=dict)
-    engine: str = "sb3"             # schema.ENGINES
+    engine: str = "sb3"             # STUDY_ENGINES
+    population: int = 1             # trials per population (engine population)
 
     @classmethod
     def parse(cls, data: dict[str, Any], benchmark: str, method: str) -> AgentProblem:
@@ -39,12 +51,16 @@ class AgentProblem(Problem):
         evaluations = count("evaluations", data.get("evaluations", 1), 1)
         if evaluations > budget:
             raise InputError(f"evaluations = {evaluations} must be in [1, budget_steps = {budget}]")
-        engine = schema.check_choice("engine", data.get("engine", "sb3"), schema.ENGINES)
-        if engine == "batched":
+        engine = schema.check_choice("engine", data.get("engine", "sb3"), STUDY_ENGINES)
+        if engine != "sb3":
             schema.check_batched_supported(benchmark, algo)
             if evaluations > 1:
-                raise InputError(f"evaluations = {evaluations}: engine batched trains to the end without "
+                raise InputError(f"evaluations = {evaluations}: engine {engine} trains to the end without "
                                  "intermediate evaluations; use evaluations 1 or engine sb3")
+        if "population" in data and engine != "population":
+            raise InputError(f"population: a setting of engine population (this study's engine is {engine})")
+        population = count("population", data.get("population", DEFAULT_POPULATION), 1, MAX_POPULATION) \
+            if engine == "population" else 1
         search = data.get("search", "all")
         if search != "all":
             if not isinstance(search, list) or not all(isinstance(name, str) for name in search):
@@ -60,7 +76,7 @@ class AgentProblem(Problem):
                 raise InputError(f"search: {both[0]} is both searched and fixed")
         # the fixed values must make a valid config with the table's defaults for the rest
         schema.validate(fixed, method, algo)
-        problem = cls(method, algo, budget, evaluations, search, fixed, engine)
+        problem = cls(method, algo, budget, evaluations, search, fixed, engine, population)
         if not problem.searched:
             raise InputError("search: empty search space (every searched field is fixed)")
         _check_bound_pairs(problem.searched, fixed, method, algo)
@@ -76,8 +92,9 @@ class AgentProblem(Problem):
         return max(1, self.budget_steps // self.evaluations)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"algo": self.algo, "budget_steps": self.budget_steps, "evaluations": self.evaluations,
+        data = {"algo": self.algo, "budget_steps": self.budget_steps, "evaluations": self.evaluations,
                 "search": self.search, "fixed": self.fixed, "engine": self.engine}
+        return {**data, "population": self.population} if self.engine == "population" else data
 
     def problem_signature(self) -> dict[str, Any]:
         signature = {"algo": self.algo, "budget_steps": self.budget_steps, "evaluations": self.evaluations}
@@ -85,14 +102,17 @@ class AgentProblem(Problem):
         return signature if self.engine == "sb3" else {**signature, "engine": self.engine}
 
     def check_pruner(self, pruner) -> None:
-        if self.engine == "batched" and pruner.axis == "seeds":
-            raise InputError(f"pruner.name = {pruner.name} stops a trial between seeds, but engine batched "
+        if self.engine != "sb3" and pruner.axis == "seeds":
+            raise InputError(f"pruner.name = {pruner.name} stops a trial between seeds, but engine {self.engine} "
                              "trains a trial's seeds at once; use another pruner or engine sb3")
 
     def search_signature(self) -> dict[str, str]:
         return {name: f"{schema.FIELDS[name].kind} {schema.FIELDS[name].range_text()}" for name in self.searched}
 
     def objective(self, definition, device: str = "cpu"):
+        if self.engine == "population":
+            from hpo.studies.population_objective import PopulationObjective  # torch and SB3: where trials run
+            return PopulationObjective(definition, device)
         from hpo.studies.agent_objective import AgentObjective  # torch and SB3: only where trials run
         return AgentObjective(definition, device)
 

@@ -15,9 +15,11 @@ updates the members with more than r gradient steps due. Networks and optimisers
 padded, blocked ones of hpo.agents.batched.population_networks and hpo.agents.batched.population_optim; a
 member that does not update in a round keeps its parameters, moments and counters exactly.
 
-What the prototype does not do yet: refill a finished member's slot with a new member, mix
-DDPG and TD3 members, batch the members' envs (each steps its own one-env VectorGridEnv), save
-run directories or checkpoints, or score members as one batch.
+Studies train on it with `engine: population` (hpo.studies.population_objective: the seeds of
+several trials as one population). What it does not do yet: refill a finished member's slot
+with a new member (a study's members share one budget and finish together; a learning-curve
+pruner would need it), mix DDPG and TD3 members, batch the members' envs (each steps its own
+one-env vector env), save run directories or checkpoints, or score members as one batch.
 """
 from __future__ import annotations
 

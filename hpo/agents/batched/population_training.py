@@ -3,6 +3,7 @@ each member's own env stack, warm-up, noise and step counters, the population ti
 update rounds of the members due (see that module's docstring)."""
 from __future__ import annotations
 
+import contextlib
 import copy
 import time
 from dataclasses import dataclass, field
@@ -19,6 +20,15 @@ from hpo.agents.batched.population_networks import (
     padded_contraction,
 )
 from hpo.agents.batched.training import BatchedCurves, _check_finite, build_sb3_model, make_vector_training_env
+from hpo.agents.callbacks import TrainingDiverged
+
+
+class MemberDiverged(TrainingDiverged):
+    """A member of a population diverged (non-finite action, reward or loss); `slot`: its slot."""
+
+    def __init__(self, message: str, seed: int, slot: int):
+        super().__init__(message, seeds=[seed])
+        self.slot = slot
 
 
 @dataclass
@@ -152,7 +162,19 @@ def _update_rounds(training: PopulationTraining, due: list[MemberRun]) -> None:
     for run in due:
         run.curves.log_losses(run.losses["critic"], run.losses["actor"])
         values = torch.stack(run.losses["critic"] + run.losses["actor"], dim=1).cpu().numpy()
-        _check_finite(values, "loss", [run.member.seed], run.num_timesteps)
+        with _member(run):
+            _check_finite(values, "loss", [run.member.seed], run.num_timesteps)
+
+
+@contextlib.contextmanager
+def _member(run: MemberRun):
+    """A divergence inside as the member's own (MemberDiverged, with its slot)."""
+    try:
+        yield
+    except MemberDiverged:
+        raise
+    except TrainingDiverged as exc:
+        raise MemberDiverged(str(exc), run.member.seed, run.slot) from None
 
 
 def fit_population(members: Sequence[Member], device: str = "cpu") -> PopulationTraining:
@@ -172,7 +194,9 @@ def fit_population(members: Sequence[Member], device: str = "cpu") -> Population
         policy_actions = training.learner.act(_padded_obs(training)) if running else None
         due = []
         for run in running:
-            if _env_step(training, run, policy_actions[run.slot]):
+            with _member(run):
+                collected = _env_step(training, run, policy_actions[run.slot])
+            if collected:
                 if run.num_timesteps > run.config["learning_starts"]:
                     due.append(run)
         if due:
@@ -183,3 +207,33 @@ def fit_population(members: Sequence[Member], device: str = "cpu") -> Population
         training.ticks += 1
     training.wall_s = time.perf_counter() - start_time
     return training
+
+
+def fit_population_dropping_diverged(members: Sequence[Member], device: str = "cpu"
+                                     ) -> tuple[PopulationTraining | None, list[int], dict[int, str]]:
+    """fit_population, leaving out the members that diverge and training the others again until
+    a population finishes (a member's result does not depend on its batchmates). Returns the
+    training (None if every member diverged), the indices into `members` of its members in slot
+    order, and why each diverged member (by index) diverged."""
+    diverged: dict[int, str] = {}
+    while True:
+        kept = [i for i in range(len(members)) if i not in diverged]
+        if not kept:
+            return None, [], diverged
+        try:
+            return fit_population([members[i] for i in kept], device), kept, diverged
+        except MemberDiverged as exc:
+            diverged[kept[exc.slot]] = str(exc)
+
+
+def member_model(training: PopulationTraining, k: int, device: str = "cpu"):
+    """The member in slot k as an SB3 model of its spec and seed, holding its trained policy (the
+    actor, critics and their targets; enough to score or save it)."""
+    run = training.members[k]
+    model = build_sb3_model(run.member.spec, run.member.seed, device)
+    model.policy.load_state_dict(training.policy_state_dict(k))
+    model.num_timesteps, model._episode_num = run.num_timesteps, run.episodes
+    model._n_updates = int(training.learner.n_updates[k])
+    model._current_progress_remaining = run.progress_remaining
+    return model
+
