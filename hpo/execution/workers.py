@@ -247,14 +247,19 @@ def run_batch(study: optuna.Study, trials: list[optuna.Trial],
             requeue_all(failed, "code error")
             raise
         else:
-            for trial, value in zip(trials, values, strict=True):
-                pruned = isinstance(value, optuna.TrialPruned)
-                try:
-                    _finish(study, trial, start, TrialState.PRUNED if pruned else TrialState.COMPLETE,
-                            value=None if pruned else value, **({"prune_reason": str(value)} if pruned else {}))
-                except optuna.exceptions.UpdateFinishedTrialError:
-                    log.warning("trial %d was failed by another process while it ran; its result is dropped",
-                                trial.number)
+            _tell_values(study, trials, values, start)
+
+
+def _tell_values(study: optuna.Study, trials: list[optuna.Trial], values: list, start: tuple[float, float]) -> None:
+    """Each trial its value: COMPLETE (FAIL for NaN), PRUNED for an optuna.TrialPruned."""
+    for trial, value in zip(trials, values, strict=True):
+        pruned = isinstance(value, optuna.TrialPruned)
+        try:
+            _finish(study, trial, start, TrialState.PRUNED if pruned else TrialState.COMPLETE,
+                    value=None if pruned else value, **({"prune_reason": str(value)} if pruned else {}))
+        except optuna.exceptions.UpdateFinishedTrialError:
+            # failed as stale by another process while it ran (run_trials): the retry owns it now
+            log.warning("trial %d was failed by another process while it ran; its result is dropped", trial.number)
 
 
 def _finish(study: optuna.Study, trial: optuna.Trial, start: tuple[float, float], state: TrialState,
