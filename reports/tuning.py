@@ -44,11 +44,15 @@ def tuning_section(view: SweepView, studies: dict, out_dir: Path) -> page.Sectio
 
 def sweep_budget(view: SweepView) -> dict[str, Any]:
     """The sweep's cost: a done cell trained its steps; another the steps it reported reaching. A
-    cell of a batch spent its share of the batch's time (its trial lasts the whole batch)."""
+    cell of a batch spent its share of the batch's CPU time (its trial lasts the whole batch)."""
     cells = view.cells
     steps = np.where(cells["state"] == "done", view.problem.steps,
                      pd.to_numeric(cells["progress_steps"], errors="coerce").fillna(0))
-    cpu_s = pd.to_numeric(cells["duration_s"], errors="coerce").fillna(0) / cells["batch_cells"].clip(lower=1)
+    # the worker's CPU seconds where the cell recorded them (a shared machine's wall time is not
+    # CPU time), else its wall time (cells stored before cpu_s was read)
+    wall = pd.to_numeric(cells["duration_s"], errors="coerce")
+    cpu = pd.to_numeric(cells["cpu_s"], errors="coerce") if "cpu_s" in cells else wall
+    cpu_s = cpu.fillna(wall).fillna(0) / cells["batch_cells"].clip(lower=1)
     return card.study_budget(pd.DataFrame({"state": cells["state"], "env_steps": steps, "cpu_s": cpu_s}))
 
 
@@ -63,8 +67,10 @@ def study_budget(study, definition) -> dict[str, Any]:
             steps = budget * len(trial.user_attrs.get("seeds", [None]))
         else:
             steps = max(trial.intermediate_values, default=0)
-        duration = (trial.datetime_complete - trial.datetime_start).total_seconds() \
-            if trial.datetime_complete and trial.datetime_start else 0.0
+        duration = trial.user_attrs.get("cpu_s")     # the worker's CPU seconds, else the wall time
+        if duration is None:
+            duration = (trial.datetime_complete - trial.datetime_start).total_seconds() \
+                if trial.datetime_complete and trial.datetime_start else 0.0
         # a trial of a population lasts the whole population: its share is the population's time over its trials
         duration /= len(trial.user_attrs.get("batch") or [trial.number])
         rows.append({"state": trial.state.name.lower(), "env_steps": steps, "cpu_s": duration})

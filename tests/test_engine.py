@@ -104,11 +104,14 @@ def test_a_batched_sweep_equals_the_sb3_sweep(two_sweeps):
     _, definition = study_store.open_study(url_of(tmp_path), "bat", read_only=True)
     assert (definition.problem.engine, definition.problem.batch_size) == ("batched", 8)
     assert main(["evaluate", "--agent", status.runs[0]["run_dir"], "--testcase", "steady-state"]) == 0
-    # each cell's trial lasts its whole batch: the report's budget counts a batch's time once
+    # each cell's trial lasts its whole batch: the report's budget counts a batch's CPU time once,
+    # the worker's CPU seconds (not the wall time, which a shared machine stretches)
     cells = sweep_results.results("bat", storage_url=url_of(tmp_path)).cells
     assert cells["batch_cells"].tolist() == [3] * 6
+    spread = cells.groupby("method")["cpu_s"].agg(["min", "max"])
+    assert (spread["min"] > 0).all() and (spread["max"] < 1.1 * spread["min"]).all()    # each its batch's
     budget = sweep_budget(SimpleNamespace(cells=cells, problem=definition.problem))
-    assert budget["cpu_hours"] == pytest.approx(cells.groupby("method")["duration_s"].mean().sum() / 3600)
+    assert budget["cpu_hours"] == pytest.approx(cells.groupby("method")["cpu_s"].mean().sum() / 3600)
 
 
 def test_diverged_seeds_fail_alone_and_the_rest_of_the_batch_is_trained_again(two_sweeps, tmp_path, monkeypatch):

@@ -75,8 +75,9 @@ def test_a_trial_stores_the_same_values_whatever_population_it_trained_in(tmp_pa
     assert [t.user_attrs.get("batch") for t in together] == [[0, 1, 2, 3]] * 4 + [None]
     assert all("batch" not in t.user_attrs for t in one_at_a_time)
     assert len({t.user_attrs["seed"] for t in together}) == len(PARAMS)
-    # the report's budget counts a population's time once, shared by its trials
-    seconds = [(t.datetime_complete - t.datetime_start).total_seconds() for t in together]
+    # the report's budget counts a population's CPU time once, shared by its trials
+    seconds = [t.user_attrs["cpu_s"] for t in together]
+    assert max(seconds[:4]) < 1.1 * min(seconds[:4])     # each the whole population's (told one after another)
     definition = study_definition.load_definition(study_file(tmp_path, "population", 4))
     budget = study_budget(storage.load_study(storage.open_storage(url_of(tmp_path)), "together"), definition)
     assert budget["cpu_hours"] * 3600 == pytest.approx(sum(seconds[:4]) / 4 + seconds[4])

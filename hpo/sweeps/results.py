@@ -149,9 +149,9 @@ class SweepResults:
 
 def results(name: str, *, storage_url: str | None = None) -> SweepResults:
     """Per cell: config, method, seed, key, state, run_dir, error, progress_steps (training steps
-    reached, where reported), duration_s (of the cell's latest attempt, where it ended; with the
-    batched engine its batch's), batch_cells (the cells run in that batch, 1 without one) and
-    `<test case>:<metric>` columns."""
+    reached, where reported), duration_s and cpu_s (wall and its worker's CPU seconds of the cell's
+    latest attempt, where it ended; with the batched engine its batch's), batch_cells (the cells
+    run in that batch, 1 without one) and `<test case>:<metric>` columns."""
     import pandas as pd
 
     study, definition = open_study(storage.resolve_url(storage_url), name, read_only=True)
@@ -166,6 +166,7 @@ def results(name: str, *, storage_url: str | None = None) -> SweepResults:
                "progress_steps": trial.user_attrs.get("progress_steps"),
                "duration_s": (trial.datetime_complete - trial.datetime_start).total_seconds()
                if trial.datetime_complete and trial.datetime_start else None,
+               "cpu_s": trial.user_attrs.get("cpu_s"),
                "batch_cells": len(trial.user_attrs.get(lease.BATCH_ATTR) or [trial.number])}
         for case, metrics in trial.user_attrs.get("metrics", {}).items():
             row.update({f"{case}:{key}": value for key, value in metrics.items() if key != "test_case"})
