@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 demo: install
 	$(VENV)/bin/sec-hpo demo
 
-# lint first: it takes seconds, the suite 20-45 minutes on 2 cores (README, Quick start)
+# lint first: it takes seconds, the suite 18-36 minutes on 2 cores (README, Quick start)
 test: install lint
 	$(PY) -m pytest -q
 
