@@ -210,15 +210,9 @@ def run_batch(study: optuna.Study, trials: list[optuna.Trial],
     start = (time.perf_counter(), time.process_time())
 
     def finish_all(state: TrialState, values: list[float] | None = None, **attrs: str) -> list[FrozenTrial]:
-        finished = []
-        for trial, value in zip(trials, values or [None] * len(trials), strict=True):
-            try:
-                finished.append(_finish(study, trial, start, state, value=value, **attrs))
-            except optuna.exceptions.UpdateFinishedTrialError:
-                # failed as stale by another process while it ran (run_trials): the retry owns it now
-                log.warning("trial %d was failed by another process while it ran; its result is dropped",
-                            trial.number)
-        return finished
+        finished = (_finish_unless_taken(study, trial, start, state, value=value, **attrs)
+                    for trial, value in zip(trials, values or [None] * len(trials), strict=True))
+        return [frozen for frozen in finished if frozen is not None]
 
     def requeue_all(finished: list[optuna.trial.FrozenTrial], reason: str) -> None:
         for frozen in finished:
@@ -254,12 +248,19 @@ def _tell_values(study: optuna.Study, trials: list[optuna.Trial], values: list, 
     """Each trial its value: COMPLETE (FAIL for NaN), PRUNED for an optuna.TrialPruned."""
     for trial, value in zip(trials, values, strict=True):
         pruned = isinstance(value, optuna.TrialPruned)
-        try:
-            _finish(study, trial, start, TrialState.PRUNED if pruned else TrialState.COMPLETE,
-                    value=None if pruned else value, **({"prune_reason": str(value)} if pruned else {}))
-        except optuna.exceptions.UpdateFinishedTrialError:
-            # failed as stale by another process while it ran (run_trials): the retry owns it now
-            log.warning("trial %d was failed by another process while it ran; its result is dropped", trial.number)
+        _finish_unless_taken(study, trial, start, TrialState.PRUNED if pruned else TrialState.COMPLETE,
+                             value=None if pruned else value, **({"prune_reason": str(value)} if pruned else {}))
+
+
+def _finish_unless_taken(study: optuna.Study, trial: optuna.Trial, start: tuple[float, float], state: TrialState,
+                         value: float | list[float] | None = None, **attrs: str) -> optuna.trial.FrozenTrial | None:
+    """_finish, or None where another process failed the trial as stale while it ran (run_trials):
+    the retry owns it now and this result is dropped."""
+    try:
+        return _finish(study, trial, start, state, value=value, **attrs)
+    except optuna.exceptions.UpdateFinishedTrialError:
+        log.warning("trial %d was failed by another process while it ran; its result is dropped", trial.number)
+        return None
 
 
 def _finish(study: optuna.Study, trial: optuna.Trial, start: tuple[float, float], state: TrialState,

@@ -58,11 +58,7 @@ class AgentObjective:
         seeds = d.seeds_of(trial.user_attrs["seed"])
 
         def score_trained(k: int, model) -> TestResult:
-            spend.train_steps = (k + 1) * p.budget_steps
-            score = self.score(model, spec)
-            if curve:      # the last point of the seed's learning curve
-                trial.report(getattr(score, d.objective.metric), (k + 1) * p.budget_steps)
-            return score
+            return self.score_trained(trial, spec, spend, k, model)
 
         if p.engine == "batched":
             trained = batch_models(spec, seeds, self.device)
@@ -85,6 +81,16 @@ class AgentObjective:
         if self._baseline is None:
             self._baseline = self.test_case.run(get_benchmark(self.definition.benchmark).baseline())
         return self._baseline
+
+    def score_trained(self, trial: optuna.Trial, spec: schema.RunSpec, spend: Spend, k: int, model) -> TestResult:
+        """Seed k's score once trained (its budget spent), reported as the last point of its
+        learning curve where the study has one (a training-steps pruner, one objective)."""
+        d = self.definition
+        spend.train_steps = (k + 1) * spec.steps
+        score = self.score(model, spec)
+        if d.pruner.axis != "seeds" and len(d.objectives) == 1:
+            trial.report(getattr(score, d.objective.metric), (k + 1) * spec.steps)
+        return score
 
     def score(self, model, spec: schema.RunSpec) -> TestResult:
         """The objective test case's result of `model` (FloatingPointError where it is not finite)."""

@@ -54,19 +54,14 @@ class PopulationObjective(BatchObjective):
 
     def _score_trial(self, trial: optuna.Trial, spec: schema.RunSpec, seeds: list[int], first: int, training,
                      slot_of: dict[int, int], diverged: dict[int, str]):
-        d, spend = self.definition, Spend()
-        curve = d.pruner.axis != "seeds" and len(d.objectives) == 1
+        spend = Spend()
 
         def run_seed(k: int, seed: int) -> TestResult:
             if first + k in diverged:
                 raise TrainingDiverged(diverged[first + k], seeds=[seed])
-            spend.train_steps = (k + 1) * spec.steps
-            score = self.agent.score(member_model(training, slot_of[first + k]), spec)
-            if curve:      # the last point of the seed's learning curve, as the batched engine reports it
-                trial.report(getattr(score, d.objective.metric), (k + 1) * spec.steps)
-            return score
+            return self.agent.score_trained(trial, spec, spend, k, member_model(training, slot_of[first + k]))
 
         try:
-            return score_seeds(trial, d, seeds, run_seed, self.agent.baseline, spend)
+            return score_seeds(trial, self.definition, seeds, run_seed, self.agent.baseline, spend)
         except optuna.TrialPruned as exc:
             return exc
