@@ -125,11 +125,8 @@ def test_resume_keeps_the_budget_and_workers_given_at_launch(tmp_path, capsys):
     launcher.communicate(timeout=30)
     assert main(["study", "status", "pi", "--storage", url_of(tmp_path)]) == 0
     assert "/6 finished" in capsys.readouterr().out
-    # a worker killed between taking a trial and recording itself (hpo.execution.workers.record_holder, a
-    # few writes) leaves a trial that is stale only after lease.grace_s (5 s here, hpo.execution.lease):
-    # wait that out, as a user resuming it would have to, rather than race it
-    if any(lease.Holder.from_attrs(t.user_attrs) is None for t in running_trials(url_of(tmp_path), "pi")):
-        time.sleep(6)
+    # a worker killed between taking a trial and recording itself leaves a trial stale only after
+    # lease.grace_s: resume waits for it (test_a_trial_taken_by_a_worker_killed_before_recording_itself_is_waited_for)
     result = study_engine.resume("pi", storage_url=url_of(tmp_path))
     assert result.budget == 6 and result.finished == 6
     assert study_store.open_study(url_of(tmp_path), "pi")[1].workers == 2
@@ -171,6 +168,33 @@ def test_a_new_trial_beyond_the_budget_is_given_back_unrun(tmp_path, monkeypatch
     budget = 3
     first, second = study.ask(), study.ask()
     assert [workers.over_budget(study, t, budget) for t in (second, first)] == [True, False]
+
+
+def test_a_trial_taken_by_a_worker_killed_before_recording_itself_is_waited_for(tmp_path):
+    # a worker killed between Study.ask and record_holder leaves a RUNNING trial with no holder,
+    # stale only after grace_s; a resume must wait that out and run it, not end with it RUNNING
+    policy = lease.LeasePolicy(heartbeat_s=1, grace_s=2)
+    study = storage.create_study(storage.open_storage(url_of(tmp_path), create=True, **policy.storage_options()), "s")
+    for x in (0.1, 0.2, 0.3):
+        study.enqueue_trial({"x": x})
+    orphan = study.ask()                     # taken, never recorded: its worker "died"
+    assert lease.untaken_wait(study, policy) == pytest.approx(2, abs=0.5)
+    ran = []
+
+    def objective(trial):
+        ran.append(trial.suggest_float("x", 0, 1))
+        return ran[-1]
+
+    start = time.monotonic()
+    workers.run_trials(pool.Worker(0), study, objective, budget=3, policy=policy, trial_seed=lambda n: n,
+                       signals=pool.StopSignals(), queued_only=True)
+    assert time.monotonic() - start >= 1.5    # it waited for the grace period
+    trials = study.get_trials()
+    assert trials[orphan.number].state == TrialState.FAIL
+    assert trials[orphan.number].user_attrs["fail_reason"] == "no holder recorded"
+    assert sorted(ran) == [0.1, 0.2, 0.3]     # the orphan's retry ran with its parameters
+    assert lease.untaken_wait(study, policy) is None
+    assert not study.get_trials(states=(TrialState.RUNNING, TrialState.WAITING))
 
 
 @pytest.mark.slow

@@ -9,7 +9,8 @@ A RUNNING trial is stale when
 - its holder ran elsewhere and its heartbeat (optuna's, written every `heartbeat_s`) is older
   than `grace_s`; or
 - it has no holder recorded and started more than `grace_s` ago (its worker died between taking
-  the trial and recording itself).
+  the trial and recording itself; a worker that runs out of other work waits for such a trial
+  rather than end with it RUNNING, hpo.execution.workers.run_trials).
 A stale trial is failed and re-queued as a WAITING trial with the same parameters and user
 attrs (its seed included), at most `max_retries` times per original trial.
 """
@@ -175,6 +176,17 @@ def stale_trials(study: optuna.Study, policy: LeasePolicy) -> list[tuple[FrozenT
                 (now - trial.datetime_start).total_seconds() > policy.grace_s:
             stale.append((trial, "no holder recorded"))
     return stale
+
+
+def untaken_wait(study: optuna.Study, policy: LeasePolicy) -> float | None:
+    """Seconds until every RUNNING trial without a recorded holder is either taken (its holder
+    records itself within moments) or stale (started more than `grace_s` ago); None when there
+    is no such trial. A worker killed between taking a trial and recording itself leaves one."""
+    now = datetime.datetime.now()
+    waits = [policy.grace_s - (now - trial.datetime_start).total_seconds()
+             for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
+             if Holder.from_attrs(trial.user_attrs) is None and trial.datetime_start]
+    return max(0.0, max(waits)) if waits else None
 
 
 def reap_stale(study: optuna.Study, policy: LeasePolicy) -> list[int]:

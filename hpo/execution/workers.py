@@ -138,8 +138,8 @@ def _ask(study: optuna.Study) -> optuna.Trial:
 
 def record_holder(trial: optuna.Trial, holder: lease.Holder) -> None:
     """Record who runs `trial`, first thing after taking it: until then a dead worker's trial
-    looks like one still being taken, stale only after lease.grace_s (hpo.execution.lease), so `resume`
-    right after a kill would leave it RUNNING."""
+    looks like one still being taken, stale only after lease.grace_s (hpo.execution.lease); a worker
+    that runs out of work waits that long for such trials (run_trials, lease.untaken_wait)."""
     for key, value in holder.attrs().items():
         trial.set_user_attr(key, value)
 
@@ -165,8 +165,16 @@ def run_trials(worker: Worker, study: optuna.Study, objective: Callable[[optuna.
     while not signals.received:
         lease.reap_stale(study, policy)
         only_queued = queued_only or (batched and not asks)
-        if study.user_attrs.get(HALTED_ATTR) or not wants_work(study, budget, queued_only=only_queued):
+        if study.user_attrs.get(HALTED_ATTR):
             return
+        if not wants_work(study, budget, queued_only=only_queued):
+            # a trial taken by a worker that died before recording itself becomes stale (and is
+            # re-queued by the reap above) only after lease.grace_s: wait for it rather than leave it
+            wait = lease.untaken_wait(study, policy)
+            if wait is None:
+                return
+            time.sleep(min(wait + 0.05, 1.0))
+            continue
         if batched:
             trials = claim_population(study, objective, holder, budget, queued_only) if asks else \
                 claim_batch(study, objective, holder)
