@@ -5,11 +5,12 @@
 # --scale equal tunes both, then re-validates each study's three best trials on fresh seeds).
 # Sized for 2 cores: the networks are fixed at the paper's actor (2 x 25) and a 2 x 64 critic (the
 # paper's 4 x 295 costs ~6x per update), 15 000 training steps per seed, 3 seeds per trial trained
-# (one agent each), scored on 10 seeded episodes with one random reference each, median over seeds.
+# as one batch (the batched engine), scored on 10 seeded episodes with one random reference each,
+# median over seeds.
 benchmark: drive
 method: sec-ddpg
 algo: ddpg
-engine: sb3
+engine: batched
 budget_steps: 15000
 evaluations: 1
 trials: 48
