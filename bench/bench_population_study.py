@@ -68,6 +68,11 @@ def main(argv: list[str] | None = None) -> None:
         label = engine if engine == "sb3" else f"population K = {args.population}"
         print(f"  {label:<18} {cpu:8.1f} CPU s ({wall:.1f} s wall), {done} trials complete: "
               f"{3600 * len(trials) / cpu:8.1f} trials per core-hour")
+    populations = {tuple(t.user_attrs.get("batch", [t.number])): t.user_attrs["population"]
+                   for t in results["population"][2] if "population" in t.user_attrs}
+    for numbers, stats in sorted(populations.items()):
+        print(f"  population of trials {', '.join(map(str, numbers))}: {stats['update_calls']} updates, "
+              f"fill {stats['fill']:.0%} of {stats['members']} members, row padding {stats['row_padding']:.0%}")
     ratio = results["sb3"][1] / results["population"][1]
     pairs = [(a.value, b.value) for a, b in zip(results["sb3"][2], results["population"][2])
              if a.value is not None and b.value is not None]

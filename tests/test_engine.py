@@ -84,6 +84,29 @@ def test_a_batched_drive_sweep_equals_the_sb3_sweep(tmp_path):
     assert_same_metrics(together, reference)
 
 
+def test_a_population_sweep_mixes_methods_and_equals_its_cells_trained_alone(two_sweeps, tmp_path):
+    """engine population: the 6 cells (SEC-DDPG and DDPG: other observation sizes) as one
+    population store the same floats as each cell trained alone (a population of one), and the
+    sb3 engine's metrics within float32 round-off."""
+    sweep(tmp_path, "pop", "population")
+    sweep(tmp_path, "alone", "population", batch_size=1)
+    together, alone = metrics(tmp_path, "pop"), metrics(tmp_path, "alone")
+    assert len(together) == 6 and together.keys() == alone.keys()
+    for key in together:
+        np.testing.assert_array_equal(together[key], alone[key], err_msg=str(key))
+    reference = metrics(two_sweeps, "sb3")
+    assert together.keys() == reference.keys()
+    for key in reference:     # a member against SB3: float32 round-off, as for population studies
+        np.testing.assert_allclose(together[key], reference[key], rtol=1e-4, atol=1e-7, err_msg=str(key))
+    for trials in trials_per_cell(url_of(tmp_path), "pop").values():
+        trial = trials[-1]
+        assert trial.state == TrialState.COMPLETE and len(trial.user_attrs["batch"]) == 6
+        status = RunDirectory(trial.user_attrs["run_dir"]).status()
+        assert status["engine"] == "population" and status["population"]["members"] == 6
+    _, definition = study_store.open_study(url_of(tmp_path), "pop", read_only=True)
+    assert definition.problem.engine == "population"
+
+
 def test_a_batched_sweep_equals_the_sb3_sweep(two_sweeps):
     tmp_path = two_sweeps
     reference, together = metrics(tmp_path, "sb3"), metrics(tmp_path, "bat")
@@ -322,13 +345,16 @@ def test_a_study_the_engine_cannot_run_is_refused_in_one_line(tmp_path, capsys, 
     assert not (tmp_path / "studies.db").exists()
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--executor", "dask"], "--executor dask: engine batched trains a batch of cells in one worker process"),
-    (["--batch-size", "0"], "--batch-size = 0 must be an integer in [1, 4096]"),
+@pytest.mark.parametrize("engine, args, message", [
+    ("batched", ["--executor", "dask"], "--executor dask: engine batched trains a batch of cells in one worker "
+     "process"),
+    ("population", ["--executor", "dask"], "--executor dask: engine population trains a batch of cells in one "
+     "worker process"),
+    ("batched", ["--batch-size", "0"], "--batch-size = 0 must be an integer in [1, 4096]"),
 ])
-def test_a_sweep_the_engine_cannot_run_is_refused_in_one_line(tmp_path, capsys, args, message):
+def test_a_sweep_the_engine_cannot_run_is_refused_in_one_line(tmp_path, capsys, engine, args, message):
     argv = ["sweep", "run", "--name", "r", "--seeds", "0-1", "--storage", url_of(tmp_path), "--root",
-            str(tmp_path / "r"), "--engine", "batched", *args]
+            str(tmp_path / "r"), "--engine", engine, *args]
     if "--config" not in args:
         argv += ["--config", str(run_file(tmp_path))]
     before = sorted(os.listdir(tmp_path))

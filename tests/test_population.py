@@ -274,3 +274,21 @@ def test_a_member_is_the_same_agent_alone_and_in_populations_of_2_and_8():
     eight = fit_population(MATES[:5] + [late] + MATES[5:] + [MATES[0]])
     assert len(eight.members) == 8 and eight.learner.critics[0].shape.layers == 3
     assert_same_member(alone, 0, eight, 5)
+
+
+def test_members_run_on_their_own_clocks_and_the_updates_say_how_full_they_were():
+    """Two members of train_freq 1 and 4 (SB3: 4 gradient steps after every 4 env steps): each
+    takes exactly its SB3 number of gradient steps; the population does not wait for the slower
+    member's rounds (each tick updates whoever is in a round), and its stats count the updates."""
+    quick = Member(spec("ddpg", 400, **{**TINY, "train_freq": 1, "batch_size": 32, "learning_starts": 100}), seed=1)
+    slow = Member(spec("ddpg", 400, **{**TINY, "train_freq": 4, "batch_size": 64, "learning_starts": 100}), seed=2)
+    training = fit_population([quick, slow])
+    assert list(training.learner.n_updates) == [300, 300]        # env steps after learning_starts
+    stats = training.stats()
+    assert stats["members"] == 2 and training.member_updates == 600
+    # the quick member alternates an env step and an update (2 ticks per step), the slow one 4 and 4:
+    # both finish near tick 2 x 400; lockstep rounds would have needed 300 + 300 x 3 / 4 update calls
+    assert training.ticks <= 2 * 400 + 8
+    assert 300 <= training.update_calls < 600 and stats["fill"] == pytest.approx(600 / training.update_calls / 2)
+    # both in one update: the 32-row member is padded to 64 rows
+    assert 0 < stats["row_padding"] <= 1 / 3

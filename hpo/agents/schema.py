@@ -30,6 +30,8 @@ ALGOS = ("ddpg", "td3", "sac")
 # computation (hpo.agents.batched, no checkpoints or periodic evaluation), for these benchmarks
 # and algorithms only
 ENGINES = ("sb3", "batched")
+# studies and sweeps also train on the population engine (members of different configurations)
+POPULATION_ENGINES = (*ENGINES, "population")
 BATCHED_BENCHMARKS = ("grid", "drive")   # those whose Benchmark has a vector_env
 BATCHED_ALGOS = ("ddpg", "td3")
 BOTH = frozenset(METHODS)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from hpo.agents.schema import ENGINES
+from hpo.agents.schema import POPULATION_ENGINES
 from hpo.cli.options import HelpFormatter, add_device_option, device
 from hpo.cli.running import log_setup
 from hpo.common.experiments import experiments_dir
@@ -27,11 +27,12 @@ def register(subparsers) -> None:
     paper.add_argument("--trials", type=int, metavar="N", help="with a scale that tunes (equal): finished trials "
                        "per study, the same for every method (default: each study file's own); a second call "
                        "with a larger N continues the studies")
-    paper.add_argument("--engine", choices=ENGINES, help="the sweeps' training engine: sb3, or batched ("
-                       "up to --batch-size seeds of a method as one batch, see `sweep run --help`); default: as "
-                       "stored, a new sweep sb3")
-    paper.add_argument("--batch-size", type=int, metavar="K", help="with --engine batched: seeds per batch at most "
-                       "(default 8)")
+    paper.add_argument("--engine", choices=POPULATION_ENGINES, help="the sweeps' training engine: sb3, batched ("
+                       "up to --batch-size seeds of a method as one batch) or population (up to --batch-size "
+                       "cells of any methods as one population), see `sweep run --help`; default: as stored, a "
+                       "new sweep sb3")
+    paper.add_argument("--batch-size", type=int, metavar="K", help="with --engine batched or population: cells per "
+                       "batch at most (default 8)")
     add_device_option(paper)
     paper.add_argument("--storage", metavar="URL", help="database URL (default: sqlite:///OUT/sec_hpo.db)")
     paper.add_argument("--no-progress", action="store_true", help="no progress bar")

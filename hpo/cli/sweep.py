@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from hpo.agents.schema import ENGINES
+from hpo.agents.schema import POPULATION_ENGINES
 from hpo.cli.options import HelpFormatter, add_executor_options, add_storage_option, add_worker_options, device
 from hpo.cli.running import run_guarded, serve
 
@@ -71,12 +71,13 @@ def register(subparsers) -> None:
 
     for sub in (run, resume):
         add_executor_options(sub)
-        sub.add_argument("--engine", choices=ENGINES, help="sb3: one stable-baselines3 agent per cell; batched: "
-                         "a worker trains up to --batch-size cells of one configuration and method as one batch "
-                         "(ddpg/td3, local executor); the sweep keeps it for later calls and workers; None: the "
-                         "sweep's (a new sweep: sb3)")
-        sub.add_argument("--batch-size", type=int, metavar="K", help="with --engine batched: cells per batch at "
-                         "most; None: the sweep's (a new sweep: 8)")
+        sub.add_argument("--engine", choices=POPULATION_ENGINES, help="sb3: one stable-baselines3 agent per cell; "
+                         "batched: a worker trains up to --batch-size cells of one configuration and method as one "
+                         "batch; population: up to --batch-size cells of any configurations and methods as one "
+                         "population (batched and population: ddpg/td3, local executor); the sweep keeps it for "
+                         "later calls and workers; None: the sweep's (a new sweep: sb3)")
+        sub.add_argument("--batch-size", type=int, metavar="K", help="with --engine batched or population: cells per "
+                         "batch at most; None: the sweep's (a new sweep: 8)")
     for sub in (run, resume, worker, status, listing):
         add_storage_option(sub)
 

@@ -37,7 +37,8 @@ log = logging.getLogger(__name__)
 # user attrs a holder writes while it runs a trial; a retry starts without them
 HOLDER_ATTRS = ("worker", "host", "pid", "process_key")
 BATCH_ATTR = "batch"            # the numbers of the trials run as one batch with it (hpo.execution.workers.run_batch)
-RUN_ATTRS = (*HOLDER_ATTRS, "fail_reason", "prune_reason", "objective_s", BATCH_ATTR)
+RUN_ATTRS = (*HOLDER_ATTRS, "fail_reason", "prune_reason", "objective_s", BATCH_ATTR,
+             "population")   # the last: how full its population was (hpo.studies.population_objective)
 # Optuna's own retry attributes (RetryHeartbeatStaleTrialCallback.retried_trial_number / retry_history
 # read them): the original trial's number and the numbers of the trials this one retries, oldest first
 FAILED_TRIAL = "failed_trial"

@@ -24,7 +24,7 @@ from hpo.agents import schema, search
 from hpo.studies.parse import count, mapping
 from hpo.studies.problem import Problem
 
-STUDY_ENGINES = (*schema.ENGINES, "population")
+STUDY_ENGINES = schema.POPULATION_ENGINES
 DEFAULT_POPULATION = 8
 MAX_POPULATION = 1024
 

@@ -21,6 +21,8 @@ from hpo.execution.workers import BatchObjective
 from hpo.studies.agent_objective import AgentObjective
 from hpo.studies.objectives import Spend, score_seeds
 
+POPULATION_ATTR = "population"   # trial user attr: how full its population's updates were (PopulationTraining.stats)
+
 
 class PopulationObjective(BatchObjective):
     """Train the trials' seeds as one population and return each trial's value (an
@@ -46,6 +48,9 @@ class PopulationObjective(BatchObjective):
         members = [Member(spec, seed) for spec, seeds in plans for seed in seeds]
         training, kept, diverged = fit_population_dropping_diverged(members, self.device)
         slot_of = {index: slot for slot, index in enumerate(kept)}
+        if training is not None:
+            for trial in trials:
+                trial.set_user_attr(POPULATION_ATTR, training.stats())
         values, first = [], 0
         for trial, (spec, seeds) in zip(trials, plans):
             values.append(self._score_trial(trial, spec, seeds, first, training, slot_of, diverged))

@@ -13,9 +13,11 @@ With `engine: batched` a worker claims up to `batch_size` queued cells of one va
 their seeds as one batch (hpo.agents.batched), each into its own `.partial` directory; then each
 cell is scored and stored as above. The cells of a diverged seed fail with the reason and the
 others are trained again without them, in the same trials (the engine couples no seeds: their
-results are the same). The engine has no checkpoints: a `.partial` directory left by a killed
-batch is trained anew. The engine and batch size are the sweep's settings, not part of its
-fingerprint: an agent does not depend on the engine that trained it beyond float32 round-off.
+results are the same). With `engine: population` a batch may hold cells of any variants and
+methods (PopulationCellObjective: one population, each member computing what it computes
+alone). The engines have no checkpoints: a `.partial` directory left by a killed batch is
+trained anew. The engine and batch size are the sweep's settings, not part of its fingerprint:
+an agent does not depend on the engine that trained it beyond float32 round-off.
 """
 from __future__ import annotations
 
@@ -167,6 +169,45 @@ class BatchedCellObjective(CellObjective, BatchObjective):
                     raise TrainingDiverged(diverged[cell.seed], seeds=[cell.seed])
                 model = load_agent(partials[cell.seed]).model
                 steps_per_s = RunDirectory(partials[cell.seed]).status()["steps_per_s"]
+                outcomes.append(self._score_and_store(model, cell, final, train_s, steps_per_s))
+            except Exception as exc:
+                outcomes.append(exc)
+        return outcomes
+
+
+class PopulationCellObjective(BatchedCellObjective):
+    """BatchedCellObjective for cells of any variants and methods of the sweep (of its one
+    algorithm), trained as one population (hpo.agents.batched.population: each member the agent
+    it is alone, bit for bit, whatever its batchmates); each cell is then scored and stored on its
+    own. A diverged member's cell fails with the reason, the others are trained again without it.
+    `train_s` of a cell is its population's; `steps_per_s` its own steps over that time."""
+
+    def group(self, trial: optuna.trial.FrozenTrial) -> int:
+        return 0             # any queued cells of the sweep share a population
+
+    def _train_batch(self, cells: list[Cell], finals: list[Path], trials: list[optuna.Trial]) -> list[Outcome]:
+        from hpo.agents.batched.population import Member
+        from hpo.agents.batched.population_training import train_population_into
+
+        partials = [partial_dir(final) for final in finals]
+        for partial in partials:
+            # what a killed population left: the engine has no checkpoint to resume
+            shutil.rmtree(partial, ignore_errors=True)
+            partial.parent.mkdir(parents=True, exist_ok=True)
+        start = time.perf_counter()
+        try:
+            training, diverged = train_population_into([Member(cell.spec, cell.seed) for cell in cells], partials,
+                                                       self.device)
+        except Exception as exc:      # the population failed: each of its cells fails alone
+            return [exc] * len(cells)
+        train_s = time.perf_counter() - start
+        outcomes: list[Outcome] = []
+        for i, (cell, final) in enumerate(zip(cells, finals)):
+            try:
+                if i in diverged:
+                    raise TrainingDiverged(diverged[i], seeds=[cell.seed])
+                model = load_agent(partials[i]).model
+                steps_per_s = RunDirectory(partials[i]).status()["steps_per_s"]
                 outcomes.append(self._score_and_store(model, cell, final, train_s, steps_per_s))
             except Exception as exc:
                 outcomes.append(exc)

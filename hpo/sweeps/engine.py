@@ -135,8 +135,8 @@ def _check_same_sweep(study: optuna.Study, name: str, definition: StudyDefinitio
 
 
 def _check_executor(engine: str, executor: str) -> None:
-    if engine == "batched" and executor != "local":
-        raise InputError(f"--executor {executor}: engine batched trains a batch of cells in one worker process; "
+    if engine != "sb3" and executor != "local":
+        raise InputError(f"--executor {executor}: engine {engine} trains a batch of cells in one worker process; "
                          "use --executor local or --engine sb3")
 
 

@@ -25,6 +25,9 @@ from hpo.studies.problem import Problem
 from hpo.sweeps.cells import Cell, Variant, cell_key
 
 MAX_BATCH = schema.MAX_BATCH
+# sb3: one stable-baselines3 agent per cell; batched: cells of one variant and method as one batch;
+# population: cells of any variants and methods as one population (hpo.sweeps.cell)
+SWEEP_ENGINES = schema.POPULATION_ENGINES
 
 
 @dataclass(frozen=True)
@@ -44,8 +47,8 @@ class SweepProblem(Problem):
     source: str = "paper"                        # what --config said
     tuning_seeds: tuple[int, ...] = ()           # seeds the source study tuned on
     fixed: dict[str, Any] = field(default_factory=dict)
-    engine: str = "sb3"                          # schema.ENGINES
-    batch_size: int = 8                          # batched: cells trained as one batch, at most
+    engine: str = "sb3"                          # SWEEP_ENGINES
+    batch_size: int = 8                          # batched, population: cells trained as one batch, at most
     benchmark: str = "grid"                      # the definition's (not stored twice)
 
     @classmethod
@@ -92,8 +95,9 @@ class SweepProblem(Problem):
             raise InputError("a sweep prunes nothing: every cell trains to its budget")
 
     def objective(self, definition, device: str = "cpu"):
-        from hpo.sweeps.cell import BatchedCellObjective, CellObjective  # torch and SB3: only where cells run
-        kind = BatchedCellObjective if self.engine == "batched" else CellObjective
+        from hpo.sweeps import cell  # torch and SB3: only where cells run
+        kind = {"sb3": cell.CellObjective, "batched": cell.BatchedCellObjective,
+                "population": cell.PopulationCellObjective}[self.engine]
         return kind(definition, device)
 
     def paper_params(self, definition) -> dict[str, Any]:
@@ -138,8 +142,8 @@ class SweepProblem(Problem):
 
 def check_engine(engine: Any, batch_size: Any, benchmark: str, algo: str) -> dict[str, Any]:
     """A sweep's engine settings (None: the defaults); InputError for what the engine cannot train."""
-    engine = schema.check_choice("--engine", SweepProblem.engine if engine is None else engine, schema.ENGINES)
-    if engine == "batched":
+    engine = schema.check_choice("--engine", SweepProblem.engine if engine is None else engine, SWEEP_ENGINES)
+    if engine != "sb3":
         schema.check_batched_supported(benchmark, algo)
     batch_size = count("--batch-size", SweepProblem.batch_size if batch_size is None else batch_size, 1, MAX_BATCH)
     return {"engine": engine, "batch_size": batch_size}

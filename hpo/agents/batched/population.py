@@ -9,11 +9,14 @@ schedule, gamma, tau, optimiser kind, LeakyReLU slopes and network widths and de
 member has its own step counters: it starts at its `join_step` (a population tick), collects
 its train_freq env steps, then takes as many gradient steps, and stops at its budget.
 
-One population tick steps every running member's env once (actions from one batched actor
-forward); the members whose collection just ended then update together, in rounds: round r
-updates the members with more than r gradient steps due. Networks and optimisers are the
-padded, blocked ones of hpo.agents.batched.population_networks and hpo.agents.batched.population_optim; a
-member that does not update in a round keeps its parameters, moments and counters exactly.
+Every member runs on its own clock. One population tick takes one gradient step of every member
+in an update round (one population update over those members) and one env step of every
+member collecting (actions from one batched actor forward); a member's own order is SB3's
+(collect train_freq env steps, then take train_freq gradient steps), so which members share a
+tick changes nobody's numbers, and members of different train_freq do not wait for each
+other's rounds. Networks and optimisers are the padded, blocked ones of
+hpo.agents.batched.population_networks and hpo.agents.batched.population_optim; a member that
+does not update in a tick keeps its parameters, moments and counters exactly.
 
 Studies train on it with `engine: population` (hpo.studies.population_objective: the seeds of
 several trials as one population). What it does not do yet: refill a finished member's slot

@@ -7,12 +7,14 @@ import contextlib
 import copy
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 import torch
 from torch import nn
 
+from envs.errors import InputError
 from hpo.agents import build, schema
 from hpo.agents.batched.learner import BatchedOUNoise
 from hpo.agents.batched.population import Member, PopulationReplayBuffer, PopulationTD3, linear_names
@@ -21,6 +23,7 @@ from hpo.agents.batched.population_networks import (
 )
 from hpo.agents.batched.training import BatchedCurves, _check_finite, build_sb3_model, make_vector_training_env
 from hpo.agents.callbacks import TrainingDiverged
+from hpo.agents.rundir import RunDirectory, RunRecord
 
 
 class MemberDiverged(TrainingDiverged):
@@ -53,6 +56,7 @@ class MemberRun:
     started: bool = False
     finished: bool = False
     progress_remaining: float = 1.0
+    pending: int = 0                         # gradient steps left in its current update round (0: collecting)
     losses: dict[str, list[torch.Tensor]] = field(default_factory=lambda: {"critic": [], "actor": []})
 
     @property
@@ -67,6 +71,18 @@ class PopulationTraining:
     buffer: PopulationReplayBuffer
     ticks: int = 0
     wall_s: float = 0.0
+    update_calls: int = 0                    # population updates (one gradient step of the members in a round)
+    member_updates: int = 0                  # gradient steps taken, all members
+    rows: int = 0                            # minibatch rows those steps used
+    padded_rows: int = 0                     # rows computed (each update pads to its widest member's grid)
+
+    def stats(self) -> dict[str, float]:
+        """How full the population's updates were: `fill`, the mean share of the members taking a
+        gradient step per update; `row_padding`, rows computed per row used, minus 1."""
+        calls = max(self.update_calls, 1)
+        return {"members": len(self.members), "update_calls": self.update_calls,
+                "fill": self.member_updates / calls / len(self.members),
+                "row_padding": self.padded_rows / max(self.rows, 1) - 1.0}
 
     def policy_state_dict(self, k: int) -> dict[str, torch.Tensor]:
         return self.learner.policy_state_dict(k, self.members[k].names)
@@ -99,12 +115,11 @@ def _setup(members: Sequence[Member], device: str, start_time: float) -> Populat
     return PopulationTraining(runs, learner, buffer)
 
 
-def _padded_obs(training: PopulationTraining) -> torch.Tensor:
+def _padded_obs(training: PopulationTraining, collecting: list[MemberRun]) -> torch.Tensor:
     obs = torch.zeros((training.learner.num_members, training.learner.obs_width), dtype=torch.float32,
                       device=training.learner.device)
-    for run in training.members:
-        if run.started and not run.finished:
-            obs[run.slot, :run.obs.shape[1]] = torch.as_tensor(run.obs[0])
+    for run in collecting:
+        obs[run.slot, :run.obs.shape[1]] = torch.as_tensor(run.obs[0])
     return obs
 
 
@@ -139,31 +154,40 @@ def _env_step(training: PopulationTraining, run: MemberRun, policy_action: np.nd
     return True
 
 
-def _update_rounds(training: PopulationTraining, due: list[MemberRun]) -> None:
-    """The gradient steps of the members whose collection ended: train_freq each, in rounds
-    (round r updates the members with more than r steps due)."""
-    for run in due:
-        run.learning_rate = float(run.schedule(run.progress_remaining))
-        run.losses = {"critic": [], "actor": []}
-    for r in range(max(run.config["train_freq"] for run in due)):
-        updating = sorted((run for run in due if r < run.config["train_freq"]), key=lambda run: run.slot)
-        members = np.array([run.slot for run in updating])
-        rows = np.array([run.config["batch_size"] for run in updating])
-        indices = np.zeros((len(updating), padded_contraction(int(rows.max()))), dtype=np.int64)
-        for i, run in enumerate(updating):
-            indices[i, :rows[i]] = run.rng.randint(0, training.buffer.size(run.slot), size=rows[i])
-        critic_losses, actor_losses, actor_stepped = training.learner.update(
-            *training.buffer.get(members, indices), members=members, rows=rows,
-            learning_rates=np.array([run.learning_rate for run in updating]))
-        for i, run in enumerate(updating):
-            run.losses["critic"].append(critic_losses[i:i + 1])
-            if actor_stepped[i]:
-                run.losses["actor"].append(actor_losses[i:i + 1])
-    for run in due:
-        run.curves.log_losses(run.losses["critic"], run.losses["actor"])
-        values = torch.stack(run.losses["critic"] + run.losses["actor"], dim=1).cpu().numpy()
-        with _member(run):
-            _check_finite(values, "loss", [run.member.seed], run.num_timesteps)
+def _start_round(run: MemberRun) -> None:
+    """The member's collection ended past its warm-up: train_freq gradient steps are due, at the
+    learning rate of its progress now (SB3's train() after collect_rollouts)."""
+    run.learning_rate = float(run.schedule(run.progress_remaining))
+    run.losses = {"critic": [], "actor": []}
+    run.pending = run.config["train_freq"]
+
+
+def _update_step(training: PopulationTraining, updating: list[MemberRun]) -> None:
+    """One gradient step of every member in an update round, as one population update (each on
+    its own minibatch rows, drawn from its own stream); a member whose round ends logs its losses."""
+    members = np.array([run.slot for run in updating])
+    rows = np.array([run.config["batch_size"] for run in updating])
+    indices = np.zeros((len(updating), padded_contraction(int(rows.max()))), dtype=np.int64)
+    training.update_calls += 1
+    training.member_updates += len(updating)
+    training.rows += int(rows.sum())
+    training.padded_rows += indices.size
+    for i, run in enumerate(updating):
+        indices[i, :rows[i]] = run.rng.randint(0, training.buffer.size(run.slot), size=rows[i])
+    critic_losses, actor_losses, actor_stepped = training.learner.update(
+        *training.buffer.get(members, indices), members=members, rows=rows,
+        learning_rates=np.array([run.learning_rate for run in updating]))
+    for i, run in enumerate(updating):
+        run.losses["critic"].append(critic_losses[i:i + 1])
+        if actor_stepped[i]:
+            run.losses["actor"].append(actor_losses[i:i + 1])
+        run.pending -= 1
+        if run.pending == 0:
+            run.curves.log_losses(run.losses["critic"], run.losses["actor"])
+            values = torch.stack(run.losses["critic"] + run.losses["actor"], dim=1).cpu().numpy()
+            with _member(run):
+                _check_finite(values, "loss", [run.member.seed], run.num_timesteps)
+            run.finished = run.num_timesteps >= run.member.spec.steps
 
 
 @contextlib.contextmanager
@@ -179,7 +203,14 @@ def _member(run: MemberRun):
 
 def fit_population(members: Sequence[Member], device: str = "cpu") -> PopulationTraining:
     """Train the members as one population until each has its budget (spec.steps env steps,
-    in whole train_freq collections as SB3 takes them). Member k sits in slot k."""
+    in whole train_freq collections as SB3 takes them). Member k sits in slot k.
+
+    Each member runs on its own clock: one tick takes one gradient step of every member in an
+    update round (one population update) and one env step of every member collecting (one
+    batched actor forward). A member's own sequence (collect train_freq steps, take train_freq
+    gradient steps, collect again) is SB3's; which members share a tick changes no member's
+    numbers, and members of different train_freq keep the population's updates full instead of
+    waiting for each other's rounds."""
     if not members:
         raise ValueError("a population needs at least one member")
     start_time = time.perf_counter()
@@ -190,20 +221,22 @@ def fit_population(members: Sequence[Member], device: str = "cpu") -> Population
             if not run.started and training.ticks >= run.member.join_step:
                 run.started = True
                 run.obs, _ = run.venv.reset(seed=[run.member.seed])
-        running = [run for run in runs if run.started and not run.finished]
-        policy_actions = training.learner.act(_padded_obs(training)) if running else None
-        due = []
-        for run in running:
-            with _member(run):
-                collected = _env_step(training, run, policy_actions[run.slot])
-            if collected:
-                if run.num_timesteps > run.config["learning_starts"]:
-                    due.append(run)
-        if due:
-            _update_rounds(training, due)
-        for run in running:
-            if run.collected == 0 and run.num_timesteps >= run.member.spec.steps:
-                run.finished = True
+        updating = [run for run in runs if run.pending > 0]
+        if updating:
+            _update_step(training, updating)
+        stepped = {run.slot for run in updating}
+        collecting = [run for run in runs if run.started and not run.finished and run.pending == 0
+                      and run.slot not in stepped]
+        if collecting:
+            policy_actions = training.learner.act(_padded_obs(training, collecting))
+            for run in collecting:
+                with _member(run):
+                    collected = _env_step(training, run, policy_actions[run.slot])
+                if collected:
+                    if run.num_timesteps > run.config["learning_starts"]:
+                        _start_round(run)
+                    else:
+                        run.finished = run.num_timesteps >= run.member.spec.steps
         training.ticks += 1
     training.wall_s = time.perf_counter() - start_time
     return training
@@ -237,3 +270,34 @@ def member_model(training: PopulationTraining, k: int, device: str = "cpu"):
     model._current_progress_remaining = run.progress_remaining
     return model
 
+
+
+def train_population_into(members: Sequence[Member], run_dirs: Sequence[str | Path], device: str = "cpu"
+                          ) -> tuple[PopulationTraining | None, dict[int, str]]:
+    """fit_population_dropping_diverged, then each trained member into its run directory (given
+    per member; each must not hold a run yet): its record, curve, model (its policy: actor,
+    critics and their targets; not the optimiser state) and a status naming the population.
+    Returns the training (None if every member diverged) and, per diverged member (index into
+    `members`), why; a diverged member's directory is not written."""
+    if len(run_dirs) != len(members):
+        raise ValueError(f"{len(run_dirs)} run directories for {len(members)} members")
+    runs = [RunDirectory(Path(path)) for path in run_dirs]
+    for run in runs:
+        run.check_writable()
+        if run.exists():
+            raise InputError(f"{run.path} already holds a training run")
+    training, kept, diverged = fit_population_dropping_diverged(members, device)
+    if training is None:
+        return None, diverged
+    stats = training.stats()
+    for slot, index in enumerate(kept):
+        run, member, state = runs[index], members[index], training.members[slot]
+        with run.lock():
+            run.create(RunRecord.new(member.spec, seed=member.seed, torch_threads=torch.get_num_threads(),
+                                     device=device))
+            status = {"steps_done": state.num_timesteps, "finished": True, "episodes": state.episodes,
+                      "wall_s": round(training.wall_s, 3),
+                      "steps_per_s": round(state.num_timesteps / max(training.wall_s, 1e-9), 2),
+                      "engine": "population", "population": stats}
+            run.finish(member_model(training, slot, device), state.curves.frame(0), status)
+    return training, diverged
