@@ -19,10 +19,12 @@ hpo.agents.batched.population_networks and hpo.agents.batched.population_optim; 
 does not update in a tick keeps its parameters, moments and counters exactly.
 
 Studies train on it with `engine: population` (hpo.studies.population_objective: the seeds of
-several trials as one population). What it does not do yet: refill a finished member's slot
-with a new member (a study's members share one budget and finish together; a learning-curve
-pruner would need it), mix DDPG and TD3 members, batch the members' envs (each steps its own
-one-env vector env), save run directories or checkpoints, or score members as one batch.
+several trials as one population), sweeps with `--engine population` (hpo.sweeps.cell: cells of
+any configurations and methods). What it does not do yet: refill a finished member's slot with
+a new member (a member of a longer budget or a train_freq that overshoots it trains on while
+the others' slots stay empty; a new member would have to fit the padded shapes and replay
+capacity), mix DDPG and TD3 members, batch the members' envs (each steps its own one-env vector
+env), or save checkpoints.
 """
 from __future__ import annotations
 
