@@ -101,6 +101,7 @@ def test_a_population_sweep_mixes_methods_and_equals_its_cells_trained_alone(two
     for trials in trials_per_cell(url_of(tmp_path), "pop").values():
         trial = trials[-1]
         assert trial.state == TrialState.COMPLETE and len(trial.user_attrs["batch"]) == 6
+        assert trial.user_attrs["progress_steps"] == 300     # the population reported each cell's progress
         status = RunDirectory(trial.user_attrs["run_dir"]).status()
         assert status["engine"] == "population" and status["population"]["members"] == 6
     _, definition = study_store.open_study(url_of(tmp_path), "pop", read_only=True)

@@ -196,8 +196,12 @@ class PopulationCellObjective(BatchedCellObjective):
             partial.parent.mkdir(parents=True, exist_ok=True)
         start = time.perf_counter()
         try:
+            def report(steps: dict[int, int]) -> None:      # each running cell's progress (`sweep status`)
+                for i, done in steps.items():
+                    trials[i].set_user_attr("progress_steps", done)
+
             training, diverged = train_population_into([Member(cell.spec, cell.seed) for cell in cells], partials,
-                                                       self.device)
+                                                       self.device, on_progress=report)
         except Exception as exc:      # the population failed: each of its cells fails alone
             return [exc] * len(cells)
         train_s = time.perf_counter() - start

@@ -8,7 +8,7 @@ import copy
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -201,7 +201,8 @@ def _member(run: MemberRun):
         raise MemberDiverged(str(exc), run.member.seed, run.slot) from None
 
 
-def fit_population(members: Sequence[Member], device: str = "cpu") -> PopulationTraining:
+def fit_population(members: Sequence[Member], device: str = "cpu",
+                   on_progress: Callable[[list[int]], None] | None = None) -> PopulationTraining:
     """Train the members as one population until each has its budget (spec.steps env steps,
     in whole train_freq collections as SB3 takes them). Member k sits in slot k.
 
@@ -210,12 +211,14 @@ def fit_population(members: Sequence[Member], device: str = "cpu") -> Population
     batched actor forward). A member's own sequence (collect train_freq steps, take train_freq
     gradient steps, collect again) is SB3's; which members share a tick changes no member's
     numbers, and members of different train_freq keep the population's updates full instead of
-    waiting for each other's rounds."""
+    waiting for each other's rounds. `on_progress(steps)`, if given, runs about forty times with
+    each slot's env steps so far (e.g. a sweep's progress_steps for its running cells)."""
     if not members:
         raise ValueError("a population needs at least one member")
     start_time = time.perf_counter()
     training = _setup(members, device, start_time)
     runs = training.members
+    report_every = max(1, max(member.spec.steps for member in members) // 20)
     while not all(run.finished for run in runs):
         for run in runs:
             if not run.started and training.ticks >= run.member.join_step:
@@ -238,11 +241,16 @@ def fit_population(members: Sequence[Member], device: str = "cpu") -> Population
                     else:
                         run.finished = run.num_timesteps >= run.member.spec.steps
         training.ticks += 1
+        if on_progress is not None and training.ticks % report_every == 0:
+            on_progress([run.num_timesteps for run in runs])
+    if on_progress is not None:
+        on_progress([run.num_timesteps for run in runs])
     training.wall_s = time.perf_counter() - start_time
     return training
 
 
-def fit_population_dropping_diverged(members: Sequence[Member], device: str = "cpu"
+def fit_population_dropping_diverged(members: Sequence[Member], device: str = "cpu",
+                                     on_progress: Callable[[dict[int, int]], None] | None = None
                                      ) -> tuple[PopulationTraining | None, list[int], dict[int, str]]:
     """fit_population, leaving out the members that diverge and training the others again until
     a population finishes (a member's result does not depend on its batchmates). Returns the
@@ -254,7 +262,9 @@ def fit_population_dropping_diverged(members: Sequence[Member], device: str = "c
         if not kept:
             return None, [], diverged
         try:
-            return fit_population([members[i] for i in kept], device), kept, diverged
+            report = None if on_progress is None else \
+                (lambda steps, kept=kept: on_progress(dict(zip(kept, steps))))
+            return fit_population([members[i] for i in kept], device, report), kept, diverged
         except MemberDiverged as exc:
             diverged[kept[exc.slot]] = str(exc)
 
@@ -272,7 +282,8 @@ def member_model(training: PopulationTraining, k: int, device: str = "cpu"):
 
 
 
-def train_population_into(members: Sequence[Member], run_dirs: Sequence[str | Path], device: str = "cpu"
+def train_population_into(members: Sequence[Member], run_dirs: Sequence[str | Path], device: str = "cpu",
+                          on_progress: Callable[[dict[int, int]], None] | None = None
                           ) -> tuple[PopulationTraining | None, dict[int, str]]:
     """fit_population_dropping_diverged, then each trained member into its run directory (given
     per member; each must not hold a run yet): its record, curve, model (its policy: actor,
@@ -286,7 +297,7 @@ def train_population_into(members: Sequence[Member], run_dirs: Sequence[str | Pa
         run.check_writable()
         if run.exists():
             raise InputError(f"{run.path} already holds a training run")
-    training, kept, diverged = fit_population_dropping_diverged(members, device)
+    training, kept, diverged = fit_population_dropping_diverged(members, device, on_progress)
     if training is None:
         return None, diverged
     stats = training.stats()
