@@ -20,12 +20,14 @@ demo: install
 	$(VENV)/bin/sec-hpo demo
 
 # lint first: it takes seconds, the suite 18-36 minutes on 2 cores (README, Quick start)
+# -n auto: one test process per core (pytest-xdist); --dist loadfile keeps a file's tests, and so
+# its module fixtures (a reference sweep, a trained agent), in one process
 test: install lint
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --dist loadfile
 
 # the unit tests: no training runs, worker pools, servers or browsers (about a minute on 2 cores)
 test-fast: install lint
-	$(PY) -m pytest -q -m "not slow and not postgres and not dask"
+	$(PY) -m pytest -q -n auto --dist loadfile -m "not slow and not postgres and not dask"
 
 lint: install
 	$(VENV)/bin/ruff check .

@@ -3,12 +3,14 @@ subprocess, reading a sweep's cells back, killing and freezing workers, the tiny
 the float32 tolerance of the batched engine."""
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Callable
@@ -171,9 +173,16 @@ window.addEventListener('load', function () {
 
 
 def install_chromium() -> str | None:
-    """None once /usr/bin/chromium exists, else why it could not be installed."""
+    """None once /usr/bin/chromium exists, else why it could not be installed. One test process
+    at a time (pytest-xdist runs several; two apt-gets at once fail on dpkg's lock)."""
     if shutil.which("apt-get") is None or os.geteuid() != 0:
         return "/usr/bin/chromium missing; install Debian's package as root: apt-get install -y chromium"
+    with open(Path(tempfile.gettempdir()) / "sec-hpo-tests-chromium.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        return None if CHROMIUM.exists() else _apt_install_chromium()
+
+
+def _apt_install_chromium() -> str | None:
     env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
     for command in (["apt-get", "update"], ["apt-get", "install", "-y", "chromium"]):
         try:
