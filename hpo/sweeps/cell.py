@@ -162,13 +162,21 @@ class BatchedCellObjective(CellObjective, BatchObjective):
             train_s, diverged = batched_training.train_dropping_diverged(train_seeds, [cell.seed for cell in cells])
         except Exception as exc:      # the batch failed: each of its cells fails alone
             return [exc] * len(cells)
+        return self._score_trained(cells, finals, [partials[cell.seed] for cell in cells],
+                                   {i: diverged[cell.seed] for i, cell in enumerate(cells) if cell.seed in diverged},
+                                   train_s)
+
+    def _score_trained(self, cells: list[Cell], finals: list[Path], partials: list[Path], diverged: dict[int, str],
+                       train_s: float) -> list[Outcome]:
+        """Per cell of a trained batch its stored result (its agent in partials[i], scored and
+        stored) or its error (diverged: why cell i diverged)."""
         outcomes: list[Outcome] = []
-        for cell, final in zip(cells, finals):
+        for i, (cell, final) in enumerate(zip(cells, finals)):
             try:
-                if cell.seed in diverged:
-                    raise TrainingDiverged(diverged[cell.seed], seeds=[cell.seed])
-                model = load_agent(partials[cell.seed]).model
-                steps_per_s = RunDirectory(partials[cell.seed]).status()["steps_per_s"]
+                if i in diverged:
+                    raise TrainingDiverged(diverged[i], seeds=[cell.seed])
+                model = load_agent(partials[i]).model
+                steps_per_s = RunDirectory(partials[i]).status()["steps_per_s"]
                 outcomes.append(self._score_and_store(model, cell, final, train_s, steps_per_s))
             except Exception as exc:
                 outcomes.append(exc)
@@ -200,22 +208,11 @@ class PopulationCellObjective(BatchedCellObjective):
                 for i, done in steps.items():
                     trials[i].set_user_attr("progress_steps", done)
 
-            training, diverged = train_population_into([Member(cell.spec, cell.seed) for cell in cells], partials,
-                                                       self.device, on_progress=report)
+            _, diverged = train_population_into([Member(cell.spec, cell.seed) for cell in cells], partials,
+                                                self.device, on_progress=report)
         except Exception as exc:      # the population failed: each of its cells fails alone
             return [exc] * len(cells)
-        train_s = time.perf_counter() - start
-        outcomes: list[Outcome] = []
-        for i, (cell, final) in enumerate(zip(cells, finals)):
-            try:
-                if i in diverged:
-                    raise TrainingDiverged(diverged[i], seeds=[cell.seed])
-                model = load_agent(partials[i]).model
-                steps_per_s = RunDirectory(partials[i]).status()["steps_per_s"]
-                outcomes.append(self._score_and_store(model, cell, final, train_s, steps_per_s))
-            except Exception as exc:
-                outcomes.append(exc)
-        return outcomes
+        return self._score_trained(cells, finals, partials, diverged, time.perf_counter() - start)
 
 
 def partial_dir(final: Path) -> Path:

@@ -224,12 +224,11 @@ def fit_population(members: Sequence[Member], device: str = "cpu",
             if not run.started and training.ticks >= run.member.join_step:
                 run.started = True
                 run.obs, _ = run.venv.reset(seed=[run.member.seed])
+        # one op per member and tick: those in a round step their update, the others their env
         updating = [run for run in runs if run.pending > 0]
+        collecting = [run for run in runs if run.started and not run.finished and run.pending == 0]
         if updating:
             _update_step(training, updating)
-        stepped = {run.slot for run in updating}
-        collecting = [run for run in runs if run.started and not run.finished and run.pending == 0
-                      and run.slot not in stepped]
         if collecting:
             policy_actions = training.learner.act(_padded_obs(training, collecting))
             for run in collecting:
@@ -279,7 +278,6 @@ def member_model(training: PopulationTraining, k: int, device: str = "cpu"):
     model._n_updates = int(training.learner.n_updates[k])
     model._current_progress_remaining = run.progress_remaining
     return model
-
 
 
 def train_population_into(members: Sequence[Member], run_dirs: Sequence[str | Path], device: str = "cpu",
