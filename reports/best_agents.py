@@ -14,15 +14,47 @@ from reports import boxplots, page, tables, timeseries
 from reports.view import DDPG, SEC, STEADY_STATE, SweepView, stem
 
 
-class Controllers:
-    """The best agent per method, the worst SEC seed and the PI, each run on a test case with a
-    trace at most once."""
+class Reevaluations:
+    """The traced runs of one report, shared by its sections: a saved model (by its run directory)
+    or the PI runs a test case at most once, and a model is loaded once, however many sections
+    (each method's best tuned trial, every configuration) show it."""
 
-    def __init__(self, view: SweepView, rows: pd.DataFrame, cells: pd.DataFrame):
+    PI = "PI"
+
+    def __init__(self):
+        self.agents: dict[str, Any] = {}
+        self.results: dict[tuple[str, str], Any] = {}
+
+    def agent(self, run_dir: str):
         from hpo.agents.evaluation import load_agent
 
-        self.view, self.rows, self.results = view, rows, {}
+        if run_dir not in self.agents:
+            self.agents[run_dir] = load_agent(run_dir)
+        return self.agents[run_dir]
+
+    def run(self, benchmark, key: str, case_name: str):
+        """The traced result of the PI (`key` = PI) or the agent saved in run directory `key`."""
+        from hpo.agents.evaluation import evaluate_model
+
+        if (key, case_name) not in self.results:
+            case = benchmark.test_case(case_name)
+            if key == self.PI:
+                result = case.run(benchmark.baseline(), trace=True)
+            else:
+                agent = self.agents[key]
+                result = evaluate_model(agent.model, agent.record, case, trace=True)
+            self.results[(key, case_name)] = result
+        return self.results[(key, case_name)]
+
+
+class Controllers:
+    """The best agent per method, the worst SEC seed and the PI of one configuration, their traced
+    runs taken from (and added to) the report's `Reevaluations`."""
+
+    def __init__(self, view: SweepView, rows: pd.DataFrame, cells: pd.DataFrame, runs: Reevaluations):
+        self.view, self.rows, self.runs = view, rows, runs
         self.agents: dict[str, Any] = {}
+        self.run_dirs: dict[str, str] = {}                     # controller label -> run directory
         self.chosen: dict[str, tuple[str, int]] = {}          # controller label -> (method, seed)
         for method, role, worst in ((SEC, "best", False), (DDPG, "best", False), (SEC, "worst", True)):
             seed = tables.best_seed(rows, method, view.selection_case, worst=worst)
@@ -31,8 +63,9 @@ class Controllers:
             label = f"{role} {method.upper()} (seed {seed})"
             if any(chosen == (method, seed) for chosen in self.chosen.values()):
                 continue  # the worst SEC seed is the best one: one SEC agent
-            run_dir = cells.loc[(cells["method"] == method) & (cells["seed"] == seed), "run_dir"].iloc[0]
-            self.agents[label] = load_agent(run_dir)
+            run_dir = str(cells.loc[(cells["method"] == method) & (cells["seed"] == seed), "run_dir"].iloc[0])
+            self.agents[label] = runs.agent(run_dir)
+            self.run_dirs[label] = run_dir
             self.chosen[label] = (method, seed)
         self.controllers = [label for label in self.chosen if label.startswith("best")] + ["PI"]
 
@@ -41,17 +74,7 @@ class Controllers:
             next((label for label, (method, _) in self.chosen.items() if method == SEC), None)
 
     def run(self, label: str, case_name: str):
-        from hpo.agents.evaluation import evaluate_model
-
-        if (label, case_name) not in self.results:
-            case = self.view.benchmark.test_case(case_name)
-            if label == "PI":
-                result = case.run(self.view.benchmark.baseline(), trace=True)
-            else:
-                agent = self.agents[label]
-                result = evaluate_model(agent.model, agent.record, case, trace=True)
-            self.results[(label, case_name)] = result
-        return self.results[(label, case_name)]
+        return self.runs.run(self.view.benchmark, self.run_dirs.get(label, Reevaluations.PI), case_name)
 
     def stored(self, label: str, case_name: str) -> float | None:
         """The sweep's stored mean reward of this controller on the case (None where not stored)."""
@@ -83,10 +106,10 @@ def _reproduced(controllers: Controllers, case_name: str) -> str:
 
 
 def best_agent_figures(view: SweepView, label: str, rows: pd.DataFrame, cells: pd.DataFrame,
-                       out_dir: Path) -> list[page.Entry]:
+                       out_dir: Path, runs: Reevaluations) -> list[page.Entry]:
     bench = view.benchmark
     try:
-        controllers = Controllers(view, rows, cells)
+        controllers = Controllers(view, rows, cells, runs)
     except (OSError, ValueError) as exc:  # a done cell's saved model is gone or unreadable
         return [page.MissingEntry("Best agents", f"a best agent's saved model cannot be loaded: {exc}")]
     selection = f"best = highest mean_reward on {view.selection_case}"

@@ -16,6 +16,7 @@ from typing import Any
 
 from envs.errors import InputError
 from reports import card, curves, page
+from reports.best_agents import Reevaluations
 from reports.sections import config_sections, overview_section
 from reports.tuning import card_data, study_section, tuning_section
 from reports.view import TUNED, SweepView, metric_names, per_seed_results, tuned_view, variant_view
@@ -47,13 +48,14 @@ def build_report(sweep_name: str, out_dir: str | Path, storage_url: str | None =
 
     out_dir.mkdir(parents=True, exist_ok=True)
     sections = [overview_section(view, status.text(), out_dir)]
+    runs = Reevaluations()      # an agent shown in several sections is re-evaluated once
     tuned = tuned_view(view)
     if tuned is not None:
-        sections += config_sections(tuned, TUNED, out_dir, band=band, failure_factor=failure_factor,
+        sections += config_sections(tuned, TUNED, out_dir, band=band, failure_factor=failure_factor, runs=runs,
                                     title=" (each method's best tuned trial)")
     for variant in problem.variants:
         sections += config_sections(variant_view(view, variant.label), variant.label, out_dir, band=band,
-                                    failure_factor=failure_factor)
+                                    failure_factor=failure_factor, runs=runs)
     sections += [study_section(view, name, study, out_dir)
                  for name, (study, _) in studies.items() if name == study_name]
     tuning = tuning_section(view, studies, out_dir)

@@ -8,7 +8,7 @@ import pandas as pd
 
 from envs.errors import InputError
 from reports import boxplots, curves, page, tables
-from reports.best_agents import best_agent_figures
+from reports.best_agents import Reevaluations, best_agent_figures
 from reports.figures import Missing
 from reports.view import DDPG, REWARDS, SEC, STEADY_STATE, SweepView, metric_names, stem, unit
 
@@ -42,16 +42,17 @@ def overview_section(view: SweepView, status_text: str, out_dir: Path) -> page.S
 
 
 def config_sections(view: SweepView, label: str, out_dir: Path, *, band: str, failure_factor: float,
-                    title: str | None = None) -> list[page.Section]:
+                    runs: Reevaluations, title: str | None = None) -> list[page.Section]:
     """Learning curves, box plots, tables, and the re-evaluated best agents of one configuration
-    (`title`: the sections' suffix; default the label where the sweep has several)."""
+    (`title`: the sections' suffix; default the label where the sweep has several; `runs`: the
+    report's re-evaluations, shared by its sections)."""
     rows = view.per_seed[view.per_seed["config"] == label]
     cells = view.cells[view.cells["config"] == label]
     of = title if title is not None else f" ({label})" if len(view.problem.variants) > 1 else ""
     return [page.Section(f"Learning curves{of}", [learning_curves(view, label, cells, out_dir, band)]),
             page.Section(f"Per-seed metrics{of}", box_plots(view, label, rows, out_dir)),
             page.Section(f"Tables{of}", result_tables(view, label, rows, out_dir, failure_factor)),
-            page.Section(f"Best agents re-evaluated{of}", best_agent_figures(view, label, rows, cells, out_dir))]
+            page.Section(f"Best agents re-evaluated{of}", best_agent_figures(view, label, rows, cells, out_dir, runs))]
 
 
 def learning_curves(view: SweepView, label: str, cells: pd.DataFrame, out_dir: Path, band: str) -> page.Entry:
