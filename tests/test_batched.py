@@ -236,6 +236,26 @@ def test_engine_training_reproduces_sb3_training(benchmark, method, algo):
     assert_same_curve(curve, reference.curve, rtol=1e-6 if benchmark == "grid" else 1e-5)
 
 
+@pytest.mark.slow
+def test_every_engine_stops_at_the_budget_when_train_freq_does_not_divide_it():
+    """train_freq 250 on a 600-step budget: collections of 250, 250 and 100 env steps, each followed
+    by as many gradient steps (SB3 alone would collect 750 and update 750 times). SB3 with
+    ExactBudget, the batched engine and a population of one train the same agent."""
+    from hpo.agents.batched.population import Member
+    from hpo.agents.batched.population_training import fit_population
+
+    spec = schema.RunSpec("grid", "sec-ddpg", "ddpg", 600, {**TINY, "train_freq": 250})
+    reference = train(spec, seed=3, progress=False)
+    assert reference.model.num_timesteps == 600 and reference.model._n_updates == 600
+    engine = batched_training.fit_batched(spec, [3])
+    assert engine.num_timesteps == 600 and engine.learner.n_updates == 600
+    population = fit_population([Member(spec, 3)])
+    assert population.members[0].num_timesteps == 600
+    for state in (engine.learner.policy_state_dict(0), population.policy_state_dict(0)):
+        assert_same_parameters(reference.model.policy.state_dict(), state)
+    assert_same_curve(engine.curves.frame(0), reference.curve)
+
+
 # a small but real configuration: odd widths everywhere (33 observations, 6 actions, a 25-wide
 # actor, the critic's one output), the sizes whose products MKL rounds differently by batch
 # count and slot unless the engine pads them

@@ -11,6 +11,7 @@ import gymnasium as gym
 import numpy as np
 import pandas as pd
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
 
 from envs.wrappers import SecWrapper
 from hpo.agents.curve import CURVE_COLUMNS, SUMMED, curve_row
@@ -46,6 +47,33 @@ class LossGuard(BaseCallback):
         for key, value in self.model.logger.name_to_value.items():
             if key.startswith("train/") and key.endswith("loss") and not math.isfinite(value):
                 raise TrainingDiverged(f"{key} = {value} in the last update")
+
+    def _on_step(self) -> bool:
+        return True
+
+
+class ExactBudget(BaseCallback):
+    """Ends training at the budget: each collection is min(train_freq, steps left) env steps.
+
+    SB3 collects whole train_freq chunks, so a train_freq that does not divide the budget trains
+    past it (a train_freq of 10 609 on a 15 000-step budget collects 21 218 steps and takes as many
+    gradient steps); here the last chunk is cut at the budget and its steps are trained on (as
+    many gradient steps as collected, gradient_steps = -1). Every other chunk is SB3's."""
+
+    def __init__(self, total_steps: int, train_freq: int):
+        super().__init__()
+        self.total_steps, self.train_freq = total_steps, train_freq
+
+    def _chunk(self) -> None:
+        left = self.total_steps - self.model.num_timesteps
+        if left > 0:   # read by learn() when it starts the next collection
+            self.model.train_freq = TrainFreq(min(self.train_freq, left), TrainFrequencyUnit.STEP)
+
+    def _on_training_start(self) -> None:
+        self._chunk()
+
+    def _on_rollout_end(self) -> None:
+        self._chunk()
 
     def _on_step(self) -> bool:
         return True

@@ -30,6 +30,7 @@ from hpo.agents import build
 from hpo.agents.callbacks import (
     DivergenceGuard,
     Every,
+    ExactBudget,
     LearningCurve,
     LossGuard,
     ProgressBar,
@@ -161,7 +162,7 @@ class _Session:
         """The callbacks of this call, in the order SB3 runs them (the order is part of the run:
         an evaluation precedes the checkpoint of the same step, which a resumed run does not repeat)."""
         state, spec = self.state, self.spec
-        callbacks: list[BaseCallback] = [LossGuard(), self.curve]
+        callbacks: list[BaseCallback] = [ExactBudget(spec.steps, spec.config["train_freq"]), LossGuard(), self.curve]
         if self.sec is not None:
             callbacks.append(SecSchedule(self.sec))
         if state is not None:

@@ -7,7 +7,8 @@ it: its own initial weights, random streams, env stack (its episode length, SEC 
 observation size), replay buffer (its capacity), minibatch size, train_freq, learning-rate
 schedule, gamma, tau, optimiser kind, LeakyReLU slopes and network widths and depths. Each
 member has its own step counters: it starts at its `join_step` (a population tick), collects
-its train_freq env steps, then takes as many gradient steps, and stops at its budget.
+its train_freq env steps, then takes as many gradient steps, and stops at its budget (its
+last collection cut there, as every engine cuts it: hpo.agents.callbacks.ExactBudget).
 
 Every member runs on its own clock. One population tick takes one gradient step of every member
 in an update round (one population update over those members) and one env step of every
@@ -21,7 +22,7 @@ does not update in a tick keeps its parameters, moments and counters exactly.
 Studies train on it with `engine: population` (hpo.studies.population_objective: the seeds of
 several trials as one population), sweeps with `--engine population` (hpo.sweeps.cell: cells of
 any configurations and methods). What it does not do yet: refill a finished member's slot with
-a new member (a member of a longer budget or a train_freq that overshoots it trains on while
+a new member (a member of a longer budget, or of fewer, longer update rounds, trains on while
 the others' slots stay empty; a new member would have to fit the padded shapes and replay
 capacity), mix DDPG and TD3 members, batch the members' envs (each steps its own one-env vector
 env), or save checkpoints.

@@ -52,6 +52,7 @@ class MemberRun:
     learning_rate: float = 0.0
     num_timesteps: int = 0
     collected: int = 0
+    chunk: int = 0           # env steps of the collection just completed: its gradient steps
     episodes: int = 0
     started: bool = False
     finished: bool = False
@@ -124,7 +125,8 @@ def _padded_obs(training: PopulationTraining, collecting: list[MemberRun]) -> to
 
 
 def _env_step(training: PopulationTraining, run: MemberRun, policy_action: np.ndarray) -> bool:
-    """fit_batched's env step for one member; True when its train_freq steps are collected."""
+    """fit_batched's env step for one member; True when its collection is complete (train_freq
+    steps, or fewer where its budget ends first)."""
     config, template = run.config, run.template
     if run.num_timesteps < config["learning_starts"]:
         unscaled = np.stack([run.warmup.sample()])
@@ -148,18 +150,18 @@ def _env_step(training: PopulationTraining, run: MemberRun, policy_action: np.nd
         run.noise.reset()
     run.progress_remaining = 1.0 - float(run.num_timesteps) / float(run.member.spec.steps)
     run.collected += 1
-    if run.collected < config["train_freq"]:
+    if run.collected < config["train_freq"] and run.num_timesteps < run.member.spec.steps:
         return False
-    run.collected = 0
+    run.chunk, run.collected = run.collected, 0    # the last collection ends at the budget
     return True
 
 
 def _start_round(run: MemberRun) -> None:
-    """The member's collection ended past its warm-up: train_freq gradient steps are due, at the
-    learning rate of its progress now (SB3's train() after collect_rollouts)."""
+    """The member's collection ended past its warm-up: as many gradient steps as it collected are
+    due, at the learning rate of its progress now (SB3's train() after collect_rollouts)."""
     run.learning_rate = float(run.schedule(run.progress_remaining))
     run.losses = {"critic": [], "actor": []}
-    run.pending = run.config["train_freq"]
+    run.pending = run.chunk
 
 
 def _update_step(training: PopulationTraining, updating: list[MemberRun]) -> None:
@@ -203,8 +205,8 @@ def _member(run: MemberRun):
 
 def fit_population(members: Sequence[Member], device: str = "cpu",
                    on_progress: Callable[[list[int]], None] | None = None) -> PopulationTraining:
-    """Train the members as one population until each has its budget (spec.steps env steps,
-    in whole train_freq collections as SB3 takes them). Member k sits in slot k.
+    """Train the members as one population until each has its budget (spec.steps env steps, in
+    train_freq collections, the last cut at the budget as fit_batched does). Member k sits in slot k.
 
     Each member runs on its own clock: one tick takes one gradient step of every member in an
     update round (one population update) and one env step of every member collecting (one

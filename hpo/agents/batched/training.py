@@ -186,7 +186,8 @@ def train_batched_into(spec: schema.RunSpec, seeds: Sequence[int], run_dirs: Seq
 
 def fit_batched(spec: schema.RunSpec, seeds: Sequence[int], device: str = "cpu",
                 progress: bool = False, on_progress: Callable[[int], None] | None = None) -> BatchedTraining:
-    """The training loop (SB3's learn with train_freq (f, "step") and gradient_steps = -1).
+    """The training loop (SB3's learn with train_freq (f, "step") and gradient_steps = -1, the last
+    collection cut at the budget as hpo.agents.callbacks.ExactBudget cuts SB3's).
 
     `on_progress(steps)`, if given, runs every twentieth of the steps (e.g. a sweep's
     progress_steps for its running cells, as hpo.agents.training.train's eval_callback does there).
@@ -202,14 +203,15 @@ def fit_batched(spec: schema.RunSpec, seeds: Sequence[int], device: str = "cpu",
     report_every = max(1, spec.steps // 20)
     train_freq, learning_starts = spec.config["train_freq"], spec.config["learning_starts"]
     while loop.t < spec.steps:
-        for _ in range(train_freq):
+        chunk = min(train_freq, spec.steps - loop.t)    # the last one ends at the budget (ExactBudget)
+        for _ in range(chunk):
             loop.env_step()
             if bar is not None:
                 bar.update(1)
             if on_progress is not None and loop.t % report_every == 0:
                 on_progress(loop.t)
         if loop.t > learning_starts:
-            loop.update(train_freq)
+            loop.update(chunk)
     if bar is not None:
         bar.close()
     loop.training.num_timesteps = loop.t
