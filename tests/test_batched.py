@@ -388,6 +388,34 @@ def test_batched_evaluation_equals_sequential_exactly(benchmark, case, request):
     # and evaluate_model takes the batched path for several episodes, with the same result
     assert batched_evaluation.batchable(spec, test_case) == (len(test_case.episode_seeds) > 1)
     assert evaluation.evaluate_model(agent.model, agent.record, test_case).summary() == sequential.summary()
+    # several agents as one batch (a sweep batch's seeds): each agent, in any slot, its own floats
+    other = evaluation.load_agent(paths[1]).model
+    alone = evaluation.evaluate_model(other, spec, test_case)
+    results = evaluation.evaluate_models([agent.model, other, agent.model], spec, test_case)
+    assert [r.summary() for r in results] == [sequential.summary(), alone.summary(), sequential.summary()]
+    assert [r.window_rewards for r in results] == [sequential.window_rewards, alone.window_rewards,
+                                                   sequential.window_rewards]
+
+
+@pytest.mark.slow
+def test_a_batch_of_agents_whose_one_fails_its_scoring_fails_that_cell_alone(batch_runs):
+    """A sweep batch's cells are scored as one batch; an agent with a non-finite action stops the
+    batch, so each is then scored alone: its cell fails, the others get their own metrics."""
+    from types import SimpleNamespace
+
+    from hpo.sweeps.cell import CellObjective
+
+    spec, paths = batch_runs
+    good = [evaluation.load_agent(path).model for path in paths]
+    broken = evaluation.load_agent(paths[0]).model
+    with torch.no_grad():
+        for parameter in broken.policy.actor.parameters():
+            parameter.fill_(float("nan"))
+    objective = CellObjective(SimpleNamespace(benchmark="grid", problem=SimpleNamespace(test_cases=["steady-state"])))
+    scores = objective._scores([good[0], broken, good[1]], spec)
+    assert isinstance(scores[1], Exception) and "non-finite" in str(scores[1])
+    expected = [objective._scores([model], spec)[0] for model in good]
+    assert [scores[0], scores[2]] == expected and all("steady-state" in score for score in expected)
 
 
 def test_batched_evaluation_refuses_the_gem_plant():

@@ -84,6 +84,16 @@ def evaluate_model(model: OffPolicyAlgorithm, record_or_spec: RunRecord | RunSpe
     return test_case.run(AgentController(model, spec), trace=trace)
 
 
+def evaluate_models(models: list[OffPolicyAlgorithm], spec: RunSpec, test_case: TestCase) -> list[TestResult]:
+    """evaluate_model of each model (all trained as `spec` says: e.g. the seeds of a batch), the
+    models' episodes run as one batch where the benchmark has a batched plant env (the same floats
+    as each model alone, hpo.agents.batched.evaluation), one model after another otherwise."""
+    plants = batched_evaluation.batch_plants(spec, test_case, agents=len(models))
+    if plants is None:
+        return [evaluate_model(model, spec, test_case) for model in models]
+    return batched_evaluation.evaluate_batched_models(models, spec, test_case, plants)
+
+
 def evaluate_agent(run_dir: str | Path, test_case: TestCase | str, trace: bool = False) -> TestResult:
     agent = load_agent(run_dir)
     return evaluate_model(agent.model, agent.record, test_case, trace=trace)

@@ -10,8 +10,10 @@ error and fails alone; `sweep resume` re-queues it up to the lease's retry cap.
 
 With `engine: batched` a worker claims up to `batch_size` queued cells of one variant and method
 (hpo.execution.workers.claim_batch: each stays its own trial, with its own lease) and trains
-their seeds as one batch (hpo.agents.batched), each into its own `.partial` directory; then each
-cell is scored and stored as above. The cells of a diverged seed fail with the reason and the
+their seeds as one batch (hpo.agents.batched), each into its own `.partial` directory; then the
+batch's agents are scored as one batch (hpo.agents.evaluation.evaluate_models: each agent's own
+floats; an agent whose scoring fails is scored again alone and fails alone), and each cell is
+stored as above. The cells of a diverged seed fail with the reason and the
 others are trained again without them, in the same trials (the engine couples no seeds: their
 results are the same). With `engine: population` a batch may hold cells of any variants and
 methods (PopulationCellObjective: one population, each member computing what it computes
@@ -36,7 +38,7 @@ import optuna
 from envs.errors import InputError
 from hpo.agents.batched import training as batched_training
 from hpo.agents.callbacks import TrainingDiverged
-from hpo.agents.evaluation import evaluate_model, load_agent
+from hpo.agents.evaluation import evaluate_models, load_agent
 from hpo.agents.rundir import RunDirectory
 from hpo.agents.training import train
 from hpo.common import files
@@ -84,21 +86,36 @@ class CellObjective:
         trained = train(cell.spec, seed=cell.seed, out_dir=partial, resume=True, progress=False,
                         device=self.device, eval_every=every,
                         eval_callback=lambda model, step: trial.set_user_attr("progress_steps", step))
-        return self._score_and_store(trained.model, cell, final, time.perf_counter() - start, trained.steps_per_s)
+        train_s, start = time.perf_counter() - start, time.perf_counter()
+        metrics = self._scores([trained.model], cell.spec)[0]
+        if isinstance(metrics, Exception):
+            raise metrics
+        return self._store(cell, final, metrics, train_s, time.perf_counter() - start, trained.steps_per_s)
 
-    def _score_and_store(self, model, cell: Cell, final: Path, train_s: float, steps_per_s: float) -> dict[str, Any]:
-        """Score the cell's trained `model` on every test case, write cell.json and the COMPLETE
+    def _scores(self, models: list, spec) -> list[dict[str, Any] | Exception]:
+        """Per model (all trained as `spec` says) its metrics on every test case of the sweep, or
+        why it has none. The models' episodes run as one batch (evaluate_models: the floats of
+        each model alone); where that fails (one model's non-finite action stops the batch), each
+        model is scored alone, so the failure is its own."""
+        try:
+            results = {name: evaluate_models(models, spec, case) for name, case in self.test_cases.items()}
+        except Exception as exc:
+            if len(models) == 1:
+                return [exc]
+            return [self._scores([model], spec)[0] for model in models]
+        scores: list[dict[str, Any] | Exception] = []
+        for k in range(len(models)):
+            bad = [name for name, per_model in results.items() if not math.isfinite(per_model[k].mean_reward)]
+            scores.append(FloatingPointError(f"{bad[0]}: non-finite mean reward {results[bad[0]][k].mean_reward}")
+                          if bad else {name: per_model[k].summary() for name, per_model in results.items()})
+        return scores
+
+    def _store(self, cell: Cell, final: Path, metrics: dict[str, Any], train_s: float, eval_s: float,
+               steps_per_s: float) -> dict[str, Any]:
+        """Write the cell's result (its `metrics` on every test case) as cell.json and the COMPLETE
         marker into its .partial directory and rename that to `final`."""
-        start = time.perf_counter()
-        metrics = {}
-        for name, case in self.test_cases.items():
-            result = evaluate_model(model, cell.spec, case)
-            if not math.isfinite(result.mean_reward):
-                raise FloatingPointError(f"{name}: non-finite mean reward {result.mean_reward}")
-            metrics[name] = result.summary()
         result = {"cell": cell.attrs(), "metrics": metrics, "run_dir": str(final), "train_s": round(train_s, 3),
-                  "eval_s": round(time.perf_counter() - start, 3), "steps_per_s": steps_per_s,
-                  "git_revision": git_revision()}
+                  "eval_s": round(eval_s, 3), "steps_per_s": steps_per_s, "git_revision": git_revision()}
         result["checksum"] = result_checksum(result)
         partial = partial_dir(final)
         (partial / CELL_FILE).write_text(json.dumps(result, indent=2) + "\n")
@@ -169,17 +186,36 @@ class BatchedCellObjective(CellObjective, BatchObjective):
     def _score_trained(self, cells: list[Cell], finals: list[Path], partials: list[Path], diverged: dict[int, str],
                        train_s: float) -> list[Outcome]:
         """Per cell of a trained batch its stored result (its agent in partials[i], scored and
-        stored) or its error (diverged: why cell i diverged)."""
-        outcomes: list[Outcome] = []
-        for i, (cell, final) in enumerate(zip(cells, finals)):
+        stored) or its error (diverged: why cell i diverged). The cells of one spec (a batch's
+        seeds; a population's cells of one configuration and method) are scored as one batch;
+        `eval_s` of a cell is its group's."""
+        outcomes: list[Outcome | None] = [None] * len(cells)
+        loaded: dict[int, tuple[Any, float]] = {}
+        for i, cell in enumerate(cells):
             try:
                 if i in diverged:
                     raise TrainingDiverged(diverged[i], seeds=[cell.seed])
-                model = load_agent(partials[i]).model
-                steps_per_s = RunDirectory(partials[i]).status()["steps_per_s"]
-                outcomes.append(self._score_and_store(model, cell, final, train_s, steps_per_s))
+                loaded[i] = load_agent(partials[i]).model, RunDirectory(partials[i]).status()["steps_per_s"]
             except Exception as exc:
-                outcomes.append(exc)
+                outcomes[i] = exc
+        groups: list[list[int]] = []
+        for i in loaded:
+            group = next((g for g in groups if cells[g[0]].spec == cells[i].spec), None)
+            if group is None:
+                groups.append([i])
+            else:
+                group.append(i)
+        for group in groups:
+            start = time.perf_counter()
+            scores = self._scores([loaded[i][0] for i in group], cells[group[0]].spec)
+            eval_s = time.perf_counter() - start
+            for i, metrics in zip(group, scores):
+                try:
+                    if isinstance(metrics, Exception):
+                        raise metrics
+                    outcomes[i] = self._store(cells[i], finals[i], metrics, train_s, eval_s, loaded[i][1])
+                except Exception as exc:
+                    outcomes[i] = exc
         return outcomes
 
 
