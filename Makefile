@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 demo: install
 	$(VENV)/bin/sec-hpo demo
 
-# lint first: it takes seconds, the suite about 20 minutes on 2 cores (README, Quick start)
+# lint first: it takes seconds, the suite about 19 minutes on 2 cores (README, Quick start)
 # -n auto: one test process per core (pytest-xdist); --dist loadfile keeps a file's tests, and so
 # its module fixtures (a reference sweep, a trained agent), in one process
 test: install lint
