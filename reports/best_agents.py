@@ -53,7 +53,6 @@ class Controllers:
 
     def __init__(self, view: SweepView, rows: pd.DataFrame, cells: pd.DataFrame, runs: Reevaluations):
         self.view, self.rows, self.runs = view, rows, runs
-        self.agents: dict[str, Any] = {}
         self.run_dirs: dict[str, str] = {}                     # controller label -> run directory
         self.chosen: dict[str, tuple[str, int]] = {}          # controller label -> (method, seed)
         for method, role, worst in ((SEC, "best", False), (DDPG, "best", False), (SEC, "worst", True)):
@@ -64,7 +63,7 @@ class Controllers:
             if any(chosen == (method, seed) for chosen in self.chosen.values()):
                 continue  # the worst SEC seed is the best one: one SEC agent
             run_dir = str(cells.loc[(cells["method"] == method) & (cells["seed"] == seed), "run_dir"].iloc[0])
-            self.agents[label] = runs.agent(run_dir)
+            runs.agent(run_dir)        # loaded now: an unreadable saved model is said up front
             self.run_dirs[label] = run_dir
             self.chosen[label] = (method, seed)
         self.controllers = [label for label in self.chosen if label.startswith("best")] + ["PI"]
@@ -113,7 +112,7 @@ def best_agent_figures(view: SweepView, label: str, rows: pd.DataFrame, cells: p
     except (OSError, ValueError) as exc:  # a done cell's saved model is gone or unreadable
         return [page.MissingEntry("Best agents", f"a best agent's saved model cannot be loaded: {exc}")]
     selection = f"best = highest mean_reward on {view.selection_case}"
-    if not controllers.agents:
+    if not controllers.run_dirs:
         return [page.MissingEntry("Best agents", f"no finished seed of {', '.join(view.methods)} on "
                                                  f"{view.selection_case} to re-evaluate")]
     entries = []
